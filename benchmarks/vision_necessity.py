@@ -1,12 +1,16 @@
 """Does the simulator make a model look? The same tiny model trained on real frames and on blank frames.
 
 Both runs use the same generated training episodes, the same prompt (task + full history), the same
-model size, steps and seed; only the pixels differ: the blind run sees one blank frame of the same
-size at every step (in training and in evaluation). Each is then evaluated closed-loop on the same
-held-out test-split tasks. If history alone decided the next action, the two would succeed equally
-often; the issue's target is ``SR(blank) <= 0.5 * SR(real)``. The last line prints the ratio.
+model, steps and seed: the pipeline config's Direct Stage 2 recipe (``configs/demo.yaml`` by default:
+its model size, data settings, and Stage-2 freeze, prompt and training settings). Only the pixels
+differ: the blind run sees one blank frame of the same size at every step (in training and in
+evaluation). Each is then evaluated closed-loop on the same held-out test-split tasks. If history
+alone decided the next action, the two would succeed equally often; the issue's target is
+``SR(blank) <= 0.5 * SR(real)``. The last line prints the ratio.
 
-    python benchmarks/vision_necessity.py [--episodes 600] [--max-steps 600] [--eval-episodes 60] [--size xs]
+    python benchmarks/vision_necessity.py [--config configs/demo.yaml] [--eval-episodes 60] [KEY=VALUE ...]
+
+KEY=VALUE pairs override the pipeline config, e.g. ``stage2.overrides.train.max_steps=600``.
 """
 
 from __future__ import annotations
@@ -26,39 +30,37 @@ REPO = Path(__file__).resolve().parents[1]
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--episodes", type=int, default=600, help="generated training episodes")
-    parser.add_argument("--max-steps", type=int, default=600, help="optimizer steps per run")
-    parser.add_argument("--batch-size", type=int, default=16, help="training batch size")
-    parser.add_argument("--learning-rate", type=float, default=2e-3, help="peak learning rate")
-    parser.add_argument("--eval-episodes", type=int, default=60, help="held-out closed-loop episodes")
-    parser.add_argument("--size", default="xs", choices=["xs", "s", "m"], help="tiny model size")
-    parser.add_argument("--image-size", type=int, default=112, help="frame side in pixels")
-    parser.add_argument("--seed", type=int, default=0, help="data, weights and training seed")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--config", default=str(REPO / "configs" / "demo.yaml"), help="pipeline config of the recipe")
+    parser.add_argument("--eval-episodes", type=int, default=None, help="held-out closed-loop episodes (default: the config's)")
     parser.add_argument("--out", default=None, help="keep the runs here (default: a temporary directory)")
+    parser.add_argument("overrides", nargs="*", help="KEY=VALUE overrides of the pipeline config")
     args = parser.parse_args()
 
     import torch
     from PIL import Image
 
-    from svll.config import load_config
     from svll.data.embodied_reasoner import read_embodied_reasoner
     from svll.data.records import write_steps
     from svll.eval.environments import EnvOptions, build_env
     from svll.eval.policies import PolicyOptions, build_policy
     from svll.eval.results import build_results
-    from svll.eval.runner import run_episodes
+    from svll.eval.runner import DEFAULT_STEP_LIMITS, run_episodes
     from svll.modeling import save_tiny_model
+    from svll.pipeline import load_pipeline_config, resolve_stage_configs
     from svll.sim.generate import generate_dataset
     from svll.trainers.sft import run_sft
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
     root = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="svll_vision_"))
     root.mkdir(parents=True, exist_ok=True)
+    cfg = load_pipeline_config(args.config, [*args.overrides, f"output_dir={root / 'pipeline'}"])
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    recipe = resolve_stage_configs(cfg, source=args.config)["direct_stage2"]
+    eval_episodes = args.eval_episodes or cfg.eval.episodes
     t0 = time.perf_counter()
-    generate_dataset(root / "data", episodes=args.episodes, seed=args.seed, image_size=args.image_size,
-                     progress=False)
+    d = cfg.data
+    generate_dataset(root / "data", episodes=d.train_episodes, seed=d.train_seed, image_size=d.image_size,
+                     perturb_rate=d.perturb_rate, categories=d.categories, labels=d.labels, progress=False)
     steps = read_embodied_reasoner(root / "data" / "train.json").steps
     write_steps(steps, root / "real.jsonl")
     blank = root / "blank.png"
@@ -67,23 +69,29 @@ def main() -> None:
     for s in steps:
         s.images = [str(blank)] * len(s.images)
     write_steps(steps, root / "blank.jsonl")
-    base = save_tiny_model(root / "base", size=args.size, seed=args.seed)
-    print(f"data: {args.episodes} episodes, {len(steps)} steps ({time.perf_counter() - t0:.0f}s)", flush=True)
+    base = save_tiny_model(root / "base", size=cfg.model.size, seed=cfg.model.seed)
+    t = recipe.train
+    print(f"recipe: {args.config} Direct Stage 2 ({cfg.model.size}, {t.max_steps} steps x {t.batch_size}, "
+          f"lr {t.learning_rate}, vision encoder {'frozen' if recipe.freeze.vision_encoder else 'trained'}); "
+          f"data: {d.train_episodes} episodes, {len(steps)} steps ({time.perf_counter() - t0:.0f}s)", flush=True)
 
-    setup = build_env("sim", EnvOptions(episodes=args.eval_episodes, seed=args.seed, image_size=args.image_size))
+    generate_dataset(root / "test", episodes=eval_episodes, seed=cfg.eval.seed, split="test", image_size=d.image_size,
+                     labels=d.labels, categories=d.categories, perturb_rate=d.perturb_rate, tasks_only=True,
+                     progress=False)
+    setup = build_env("sim", EnvOptions(tasks_file=str(root / "test" / "tasks.jsonl")))
     rows = {}
     for name in ("real", "blank"):
         t = time.perf_counter()
-        cfg = load_config(REPO / "configs" / "tiny" / "stage2.yaml", [
-            f"model.name_or_path={base}", f"output_dir={root / name}", f"data.train_file={root / (name + '.jsonl')}",
-            "data.eval_fraction=0", f"train.max_steps={args.max_steps}", f"train.batch_size={args.batch_size}",
-            f"train.learning_rate={args.learning_rate}", "train.logging_steps=50", f"seed={args.seed}",
-            f"train.save_steps={args.max_steps + 1}"], stage="stage2")
-        report = run_sft(cfg, progress=False).report
+        run = recipe.model_copy(deep=True)
+        run.model.name_or_path, run.output_dir = str(base), str(root / name)
+        run.data.train_file, run.data.format, run.data.eval_fraction = str(root / (name + ".jsonl")), "steps", 0.0
+        run.train.save_steps = max(run.train.max_steps, 1) + 1
+        report = run_sft(run, progress=False).report
         train_s = time.perf_counter() - t
-        policy = build_policy(f"hf:{root / name}", PolicyOptions(seed=args.seed, blank_images=name == "blank"))
-        episodes = run_episodes(policy, setup.factory, setup.tasks, progress=False, batch_size=16)
-        res = build_results(episodes, policy=f"hf:{root / name}", env="sim", seed=args.seed, label=name)
+        policy = build_policy(f"hf:{root / name}", PolicyOptions(seed=cfg.eval.seed, blank_images=name == "blank"))
+        episodes = run_episodes(policy, setup.factory, setup.tasks, progress=False, batch_size=cfg.eval.batch_size,
+                                step_limits={**DEFAULT_STEP_LIMITS, **cfg.eval.step_limits}, loop_k=cfg.eval.loop_k)
+        res = build_results(episodes, policy=f"hf:{root / name}", env="sim", seed=cfg.eval.seed, label=name)
         rows[name] = (res["metrics"]["SR"], res["metrics"]["VAR"], report["losses"][-1]["loss"], train_s)
         sr, var, loss, secs = rows[name]
         print(f"{name:>5}: final loss {loss:.3f}, SR {100 * sr['value']:.1f}% "

@@ -41,8 +41,13 @@ class ModelSection(Section):
 
 
 class FreezeSection(Section):
+    vision_encoder: bool = Field(
+        True,
+        description="Freeze the vision encoder (the paper's Stages 1-2). false trains it too: for models built "
+        "from random weights (the tiny CPU models), whose encoder has nothing to keep.",
+    )
     train_merger: bool = Field(
-        True, description="Train the vision-language merger (the projector); the vision encoder is always frozen."
+        True, description="Train the vision-language merger (the projector) while the vision encoder is frozen."
     )
 
 
@@ -66,6 +71,12 @@ class PromptSection(Section):
     history: Literal["blocked", "full"] = Field(description="History channel: blocked (absent) or full (listed).")
     max_history: int | None = Field(None, ge=0, description="Keep only the most recent N actions (null: all).")
     use_thoughts: bool = Field(False, description="Train on the thought before the action, not the action alone.")
+    system: str | None = Field(
+        None,
+        description="System text (null: svll's built-in role + action vocabulary). Kept in the checkpoint's "
+        "svll_config.yaml, so evaluation and later stages prompt the model with it. A short one makes tiny models "
+        "train faster (the built-in is ~80 of a tiny model's ~170 tokens).",
+    )
 
 
 class TrainSection(Section):
@@ -149,6 +160,7 @@ class Stage3Prompt(Section):
         None, description="History channel; null: the Stage-2 checkpoint's own (from its svll_config.yaml), else full."
     )
     max_history: int | None = Field(None, ge=0, description="Keep only the most recent N actions (null: the model's).")
+    system: str | None = Field(None, description="System text (null: the Stage-2 checkpoint's own, else svll's built-in).")
 
 
 class LoraSection(Section):

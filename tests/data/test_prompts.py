@@ -45,3 +45,13 @@ def test_thoughts_wrap_the_action_in_decision_making():
     step = _step([], thought="The fridge is closed.")
     assert target_text(step) == "Open(Fridge)"
     assert target_text(step, use_thoughts=True) == "The fridge is closed.\n<DecisionMaking>Open(Fridge)</DecisionMaking>"
+
+
+def test_system_text_defaults_to_the_built_in_and_can_be_replaced():
+    from svll.data.prompts import SYSTEM_PROMPT
+
+    step = _step([])
+    assert build_messages(step, history="full")[0]["content"][0]["text"] == SYSTEM_PROMPT
+    custom = build_messages(step, history="full", system="Next action.")
+    assert custom[0] == {"role": "system", "content": [{"type": "text", "text": "Next action."}]}
+    assert custom[1:] == build_messages(step, history="full")[1:]

@@ -14,6 +14,7 @@ from eval_fakes import (  # noqa: F401 - fixtures
     varied_tiny_dir_fixture,
 )
 
+from svll.data.records import Step
 from svll.errors import SvllError
 from svll.eval.metrics import summarize
 from svll.eval.policies import ExpertPolicy, PolicyOptions, RandomPolicy, build_policy
@@ -172,6 +173,11 @@ def test_hf_history_from_the_saved_config(varied_tiny_dir, tmp_path):
     assert build_policy(f"hf:{ckpt}").history == "blocked"
     assert build_policy(f"hf:{ckpt}", PolicyOptions(history="full", max_history=2)).max_history == 2
     assert build_policy(f"hf:{varied_tiny_dir}").history == "full"  # no saved config: full
+    assert build_policy(f"hf:{varied_tiny_dir}").encoder.system is None  # the built-in system text
+    (ckpt / "svll_config.yaml").write_text(yaml.safe_dump({"prompt": {"history": "full", "system": "Act."}}))
+    policy = build_policy(f"hf:{ckpt}")
+    step = Step("e", 0, "Find the Mug.", [], [], "")
+    assert policy.encoder.prompt_text(step).startswith("<|im_start|>system\nAct.<|im_end|>")
 
 
 def test_hf_loads_a_stage3_adapter_over_its_base(varied_tiny_dir, tmp_path, one_thread):

@@ -4,7 +4,7 @@ import copy
 
 import torch
 
-from svll.modeling import build_tiny_model, freeze_vision_encoder
+from svll.modeling import apply_freeze, build_tiny_model, freeze_vision_encoder
 
 
 def test_patch_embedding_as_matmul_equals_the_conv():
@@ -30,3 +30,19 @@ def test_freeze_is_idempotent_and_survives_deepcopy():
     clone = copy.deepcopy(model)
     block = clone.model.visual.blocks[0]
     assert block.forward.__self__ is block  # rebound to the copy, not the original
+
+
+def test_apply_freeze_unfrozen_trains_the_vision_encoder_after_a_frozen_stage():
+    model, _ = build_tiny_model("xs", seed=0)
+    frozen = apply_freeze(model, vision_encoder=True, train_merger=True)
+    assert frozen.frozen > 0
+    everything = apply_freeze(model, vision_encoder=False)  # e.g. Stage 2 of a from-scratch model
+    assert everything.frozen == 0
+    visual = model.model.visual
+    assert not any(getattr(m, "_svll_no_grad", False) for m in [visual.patch_embed, *visual.blocks, visual.merger])
+    pixels = torch.randn(64, 3 * 2 * 14 * 14)
+    out = visual(pixels, grid_thw=torch.tensor([[1, 8, 8]]))
+    out = out.pooler_output if hasattr(out, "pooler_output") else out
+    out = out[0] if isinstance(out, tuple) else out
+    out.sum().backward()
+    assert visual.patch_embed.proj.weight.grad is not None and visual.patch_embed.proj.weight.grad.abs().sum() > 0

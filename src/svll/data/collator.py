@@ -113,6 +113,7 @@ class StepEncoder:
         use_thoughts: train on ``thought`` + action instead of the action alone.
         max_length: longest allowed sequence; a longer step is an error (truncation would cut image
             tokens or the target), never a silent cut.
+        system: the system text (``None``: the built-in :data:`svll.data.prompts.SYSTEM_PROMPT`).
     """
 
     processor: Any
@@ -121,10 +122,13 @@ class StepEncoder:
     use_thoughts: bool = False
     max_length: int = 4096
     images_kwargs: dict[str, Any] = field(default_factory=dict)
+    system: str | None = None
 
     def prompt_text(self, step: Step) -> str:
         """The chat-formatted prompt, ending with the generation prompt ``<|im_start|>assistant\\n``."""
-        messages = build_messages(step, history=self.history, max_history=self.max_history, include_target=False)
+        messages = build_messages(
+            step, history=self.history, max_history=self.max_history, include_target=False, system=self.system
+        )
         return self.processor.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
 
     def encode_prompt(self, step: Step) -> dict[str, torch.Tensor]:

@@ -61,6 +61,7 @@ def build_messages(
     max_history: int | None = None,
     use_thoughts: bool = False,
     include_target: bool = True,
+    system: str | None = None,
 ) -> list[dict[str, Any]]:
     """Chat messages for one step, in the format of Qwen2.5-VL's chat template.
 
@@ -70,6 +71,8 @@ def build_messages(
         max_history: keep only the most recent ``max_history`` actions (``None``: all).
         use_thoughts: precede the target action with the step's thought.
         include_target: append the assistant turn (training); ``False`` for inference.
+        system: the system text (``None``: :data:`SYSTEM_PROMPT`). A model is prompted at inference
+            with the system text it was trained with (its ``svll_config.yaml`` keeps it).
 
     Returns:
         ``[system, user]`` or ``[system, user, assistant]`` message dicts; image slots are
@@ -78,7 +81,7 @@ def build_messages(
     content: list[dict[str, Any]] = [{"type": "image"} for _ in step.images]
     content.append({"type": "text", "text": user_text(step, history=history, max_history=max_history)})
     messages: list[dict[str, Any]] = [
-        {"role": "system", "content": [{"type": "text", "text": SYSTEM_PROMPT}]},
+        {"role": "system", "content": [{"type": "text", "text": SYSTEM_PROMPT if system is None else system}]},
         {"role": "user", "content": content},
     ]
     if include_target:

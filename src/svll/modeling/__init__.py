@@ -1,6 +1,12 @@
 """Models: loading, freeze rules, the tiny offline model factory."""
 
-from svll.modeling.freeze import TrainableSummary, count_parameters, freeze_vision_encoder, vision_tower
+from svll.modeling.freeze import (
+    TrainableSummary,
+    apply_freeze,
+    count_parameters,
+    freeze_vision_encoder,
+    vision_tower,
+)
 from svll.modeling.loading import load_model_and_processor, load_processor, resolve_dtype
 from svll.modeling.processor import SvllQwen2_5_VLImageProcessor, register_processor
 from svll.modeling.tiny import TINY_SPECS, build_tiny_model, build_tiny_processor, save_tiny_model
@@ -12,6 +18,7 @@ __all__ = [
     "build_tiny_model",
     "build_tiny_processor",
     "count_parameters",
+    "apply_freeze",
     "freeze_vision_encoder",
     "load_model_and_processor",
     "load_processor",

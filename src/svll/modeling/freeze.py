@@ -122,6 +122,22 @@ def freeze_vision_encoder(model: nn.Module, *, train_merger: bool = True) -> Tra
     return count_parameters(model)
 
 
+def apply_freeze(model: nn.Module, *, vision_encoder: bool = True, train_merger: bool = True) -> TrainableSummary:
+    """The Stage 1/2 freeze rule: :func:`freeze_vision_encoder` (the paper's), or everything trains.
+
+    ``vision_encoder=False`` trains the whole model, the vision encoder included: meant for a model
+    built from random weights (the tiny CPU models), whose encoder has learnt nothing worth keeping.
+    """
+    if vision_encoder:
+        return freeze_vision_encoder(model, train_merger=train_merger)
+    visual = vision_tower(model)
+    for p in model.parameters():
+        p.requires_grad_(True)
+    for module in [visual.patch_embed, *visual.blocks, visual.merger]:
+        run_with_grad(module)
+    return count_parameters(model)
+
+
 def count_parameters(model: nn.Module) -> TrainableSummary:
     """Trainable and frozen parameter counts."""
     trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)

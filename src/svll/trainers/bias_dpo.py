@@ -288,13 +288,18 @@ class Stage3Result:
     report: dict[str, Any]
 
 
-def resolve_history(cfg: Stage3Config) -> tuple[str, int | None]:
-    """The prompt format Stage 3 trains in: the config's, else the Stage-2 checkpoint's, else ``full``."""
+def resolve_history(cfg: Stage3Config) -> tuple[str, int | None, str | None]:
+    """The prompt format Stage 3 trains in: the config's, else the Stage-2 checkpoint's, else the defaults.
+
+    Returns ``(history, max_history, system)``: ``full``, all actions and the built-in system text
+    when neither says.
+    """
     saved = load_saved_config(cfg.model.name_or_path) if Path(cfg.model.name_or_path).is_dir() else None
-    saved_prompt = (saved or {}).get("prompt", {})
+    saved_prompt = (saved or {}).get("prompt", {}) or {}
     history = cfg.prompt.history or saved_prompt.get("history") or "full"
     max_history = cfg.prompt.max_history if cfg.prompt.max_history is not None else saved_prompt.get("max_history")
-    return history, max_history
+    system = cfg.prompt.system if cfg.prompt.system is not None else saved_prompt.get("system")
+    return history, max_history, system
 
 
 def load_pairs(cfg: Stage3Config) -> list[PreferencePair]:
@@ -320,9 +325,9 @@ class Stage3Setup:
 def build_stage3(cfg: Stage3Config, *, progress: bool = True) -> Stage3Setup:
     """Resolve the config, read the pairs, load the model and build the trainer (nothing trained yet)."""
     # Config: the prompt format is the Stage-2 model's unless set here.
-    history, max_history = resolve_history(cfg)
+    history, max_history, system = resolve_history(cfg)
     cfg = cfg.model_copy(deep=True)
-    cfg.prompt.history, cfg.prompt.max_history = history, max_history
+    cfg.prompt.history, cfg.prompt.max_history, cfg.prompt.system = history, max_history, system
 
     # Data first: a bad file fails before the model loads.
     pairs = load_pairs(cfg)
@@ -341,7 +346,7 @@ def build_stage3(cfg: Stage3Config, *, progress: bool = True) -> Stage3Setup:
     )
     encoder = StepEncoder(
         processor, history=history, max_history=max_history, max_length=cfg.train.max_length,
-        images_kwargs=images_kwargs(cfg.model),
+        images_kwargs=images_kwargs(cfg.model), system=system,
     )
     b = cfg.bdpo
     loss = BiasDPOLoss(

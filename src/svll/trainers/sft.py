@@ -29,7 +29,7 @@ from svll.data.sources import load_steps
 from svll.errors import SvllError
 from svll.eval.offline import predict_actions
 from svll.losses import sft_token_loss
-from svll.modeling import freeze_vision_encoder, load_model_and_processor
+from svll.modeling import apply_freeze, load_model_and_processor
 from svll.trainers.args import to_training_arguments
 from svll.trainers.common import (
     ResumeFullWeightsMixin,
@@ -92,14 +92,14 @@ def run_sft(cfg: SFTStageConfig, *, progress: bool = True) -> SFTResult:
     set_seed(cfg.seed)
     out = Path(cfg.output_dir)
 
-    # Model: everything but the vision encoder trains.
+    # Model: everything but the vision encoder trains (all of it with freeze.vision_encoder=false).
     model, processor = load_model_and_processor(
         cfg.model.name_or_path,
         dtype=cfg.model.dtype,
         trust_remote_code=cfg.model.trust_remote_code,
         attn_implementation=cfg.model.attn_implementation,
     )
-    trainable = freeze_vision_encoder(model, train_merger=cfg.freeze.train_merger)
+    trainable = apply_freeze(model, vision_encoder=cfg.freeze.vision_encoder, train_merger=cfg.freeze.train_merger)
     log.info("%s: %s", cfg.stage, trainable)
 
     # Data: read, filter, hold out episodes.
@@ -119,6 +119,7 @@ def run_sft(cfg: SFTStageConfig, *, progress: bool = True) -> SFTResult:
         history=cfg.prompt.history,
         max_history=cfg.prompt.max_history,
         use_thoughts=cfg.prompt.use_thoughts,
+        system=cfg.prompt.system,
         max_length=cfg.train.max_length,
         images_kwargs=images_kwargs(cfg.model),
     )

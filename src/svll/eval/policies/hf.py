@@ -87,7 +87,8 @@ class HFPolicy:
         self.max_history = opts.max_history if opts.max_history is not None else prompt.get("max_history")
         images_kwargs = {k: model_cfg[k] for k in ("min_pixels", "max_pixels") if model_cfg.get(k)}
         self.encoder = StepEncoder(
-            processor, history=self.history, max_history=self.max_history, images_kwargs=images_kwargs
+            processor, history=self.history, max_history=self.max_history, images_kwargs=images_kwargs,
+            system=prompt.get("system"),
         )
         # A model trained on thought + action writes a thought first; the grammar only covers the action.
         self.use_thoughts = bool(prompt.get("use_thoughts", False))
