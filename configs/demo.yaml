@@ -1,9 +1,10 @@
 # svll pipeline --config configs/demo.yaml   (what `bash scripts/demo.sh` runs)
 # The CPU demo: an xs tiny Qwen2.5-VL trained from scratch on simulator expert episodes,
 # Stage 1 -> Stage 2 -> Direct Stage 2 (ablation) -> Stage-2 rollout preferences -> Stage 3, then every row
-# evaluated closed-loop on the same held-out test-split tasks. Aimed at under 20 minutes on 2 CPU cores
-# (small model, many steps, 112 px frames, decoding constrained to the action grammar). Measured so far: the
-# pipeline runs end to end but this budget does not yet make the model learn (best row 5% SR; README "Measured").
+# evaluated closed-loop on the same held-out test-split tasks. Aimed at under 20 minutes on 2 CPU cores.
+# Tuned on val-split tasks, never on the test split: batch 8 learnt more per second than 4 or 16, the
+# xs model more per step than wider or deeper ones, a short system text halves the prompt, and a
+# from-scratch vision encoder trains (freeze.vision_encoder: false). Measured results: README "Measured".
 # Every value is a knob: override any key as key=value, e.g.
 #   svll pipeline --config configs/demo.yaml stage2.overrides.train.max_steps=1000 eval.episodes=100
 output_dir: runs/demo
@@ -19,15 +20,19 @@ data:
 stage1:
   config: configs/tiny/stage1.yaml
   overrides:
+    freeze: {vision_encoder: false}      # a random encoder has nothing to keep: it trains too
+    prompt: {system: "Next action."}     # the built-in system text is ~80 of ~170 prompt tokens
     data: {eval_fraction: 0.05}          # held-out training episodes for next-action accuracy
-    train: {max_steps: 500, batch_size: 16, learning_rate: 2.0e-3, warmup_ratio: 0.05, lr_scheduler: cosine,
-            logging_steps: 25, save_steps: 250, save_total_limit: 1}
+    train: {max_steps: 2500, batch_size: 8, learning_rate: 2.0e-3, warmup_ratio: 0.05, lr_scheduler: cosine,
+            logging_steps: 100, save_steps: 1000, save_total_limit: 1, dataloader_workers: 1}
 stage2:
   config: configs/tiny/stage2.yaml
   overrides:
+    freeze: {vision_encoder: false}
+    prompt: {system: "Next action."}
     data: {eval_fraction: 0.05}
-    train: {max_steps: 700, batch_size: 16, learning_rate: 1.0e-3, warmup_ratio: 0.05, lr_scheduler: cosine,
-            logging_steps: 25, save_steps: 350, save_total_limit: 1}
+    train: {max_steps: 3000, batch_size: 8, learning_rate: 2.0e-3, warmup_ratio: 0.05, lr_scheduler: cosine,
+            logging_steps: 100, save_steps: 1000, save_total_limit: 1, dataloader_workers: 1}
 direct_stage2:
   overrides: {}            # the ablation differs from Stage 2 only in starting from the base
 prefs:
