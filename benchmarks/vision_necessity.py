@@ -60,7 +60,8 @@ def main() -> None:
     t0 = time.perf_counter()
     d = cfg.data
     generate_dataset(root / "data", episodes=d.train_episodes, seed=d.train_seed, image_size=d.image_size,
-                     perturb_rate=d.perturb_rate, categories=d.categories, labels=d.labels, progress=False)
+                     perturb_rate=d.perturb_rate, mistake_rate=d.mistake_rate, categories=d.categories,
+                     labels=d.labels, progress=False)
     steps = read_embodied_reasoner(root / "data" / "train.json").steps
     write_steps(steps, root / "real.jsonl")
     blank = root / "blank.png"

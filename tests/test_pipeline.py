@@ -192,6 +192,15 @@ def test_config_change_reruns_that_step_and_what_follows(mini_run) -> None:
     assert _status(_run(_mini(out)))["stage2"] == "ran"
 
 
+def test_recovery_demonstrations_redo_the_training_data_only(mini_run) -> None:
+    out, _, _ = mini_run
+    _run(_mini(out))
+    plan = Pipeline(_mini(out, "data.mistake_rate=0.2")).plan()
+    assert plan["data"] == "run" and plan["stage1"] == "run"
+    assert plan["eval_tasks"] == plan["base"] == plan["eval_expert"] == "skip"  # held-out tasks are unaffected
+    assert Pipeline(_mini(out)).plan()["data"] == "skip"
+
+
 @pytest.mark.slow
 def test_from_stage3_restarts_there(mini_run) -> None:
     out, _, _ = mini_run

@@ -67,14 +67,17 @@ def _sim_generate(args: argparse.Namespace) -> int:
         labels=args.labels,
         categories=args.categories,
         perturb_rate=args.perturb_rate,
+        mistake_rate=args.mistake_rate,
         tasks_only=args.tasks_only,
         progress=not args.no_progress,
     )
     what = "tasks.jsonl" if args.tasks_only else f"train.json ({report.n_images} images) and tasks.jsonl"
-    share = report.n_decidable / max(1, report.n_steps)
+    share = report.n_decidable / max(1, report.n_steps - report.n_mistakes)
     print(
         f"{report.n_episodes} {report.split} episodes (seeds {report.seeds[0]}..{report.seeds[1]}), "
-        f"{report.n_steps} steps ({share:.0%} decidable from the frame): {what} in {report.out_dir}"
+        f"{report.n_steps} steps ({share:.0%} decidable from the frame"
+        + (f"; {report.n_mistakes} deliberate mistakes, never targets" if report.n_mistakes else "")
+        + f"): {what} in {report.out_dir}"
     )
     return 0
 
@@ -88,7 +91,8 @@ def _sim_show(args: argparse.Namespace) -> int:
     if args.scale < 1:
         raise SvllError(f"--scale must be an integer >= 1, got {args.scale}")
     category = args.category or category_for_seed(args.seed)
-    episode = run_expert(make_instance(args.seed, category), perturb_rate=args.perturb_rate)
+    episode = run_expert(make_instance(args.seed, category), perturb_rate=args.perturb_rate,
+                         mistake_rate=args.mistake_rate)
     sheet = contact_sheet(episode, image_size=_image_size(args.image_size), scale=args.scale, labels=args.labels)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -163,6 +167,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="task categories; seed s gets categories[s %% len(categories)]")
     gen.add_argument("--perturb-rate", type=float, default=0.1,
                      help="chance after each action that a door swings shut or an object is moved")
+    gen.add_argument("--mistake-rate", type=float, default=0.0,
+                     help="recovery demonstrations: chance before each expert step of a deliberate mistake "
+                          "(kept in later steps' history, never a training target)")
     gen.add_argument("--labels", action="store_true", help="write type names on the frames")
     gen.add_argument("--tasks-only", action="store_true", help="write tasks.jsonl only (an evaluation task list)")
     gen.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -176,6 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("--image-size", default="112", help="frame size: PX or WxH")
     show.add_argument("--scale", type=int, default=2, help="integer upscaling of each frame on the sheet")
     show.add_argument("--perturb-rate", type=float, default=0.0, help="perturbation rate of the episode")
+    show.add_argument("--mistake-rate", type=float, default=0.0, help="deliberate-mistake rate of the episode")
     show.add_argument("--labels", action="store_true", help="write type names on the frames")
     show.add_argument("--debug", action="store_true", help="show tracebacks")
     show.set_defaults(fn=_sim_show)

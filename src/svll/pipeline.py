@@ -135,6 +135,11 @@ class PipelineData(Section):
     train_seed: int = Field(0, ge=0, description="First task seed of the training episodes, as an offset in the train split.")
     image_size: int | tuple[int, int] = Field(112, description="Frame size: PX (square) or [W, H]; training and evaluation alike.")
     perturb_rate: float = Field(0.1, ge=0.0, le=1.0, description="In-episode perturbation rate (doors swing shut, objects move).")
+    mistake_rate: float = Field(
+        0.0, ge=0.0, le=1.0,
+        description="Recovery demonstrations in the training data: chance of a deliberate mistake before each expert "
+        "step (in later steps' history, never a target). Held-out tasks are unaffected.",
+    )
     categories: list[str] = Field(default_factory=lambda: list(CATEGORIES), description="Task categories, round-robin by seed.")
     labels: bool = Field(False, description="Write type names on the frames.")
 
@@ -509,7 +514,8 @@ class Pipeline:
         prefs_seed = cfg.prefs.seed if cfg.prefs.seed is not None else (
             d.train_seed + d.train_episodes if cfg.prefs.split == "train" else 0)
         all_steps = [
-            Step("data", (), {"episodes": d.train_episodes, "seed": d.train_seed, "split": "train", **gen},
+            Step("data", (), {"episodes": d.train_episodes, "seed": d.train_seed, "split": "train", **gen,
+                              **({"mistake_rate": d.mistake_rate} if d.mistake_rate else {})},
                  self._run_data, (lay.train_data,), (lay.train_data / "train.json",)),
             Step("eval_tasks", (), {"episodes": cfg.eval.episodes, "seed": cfg.eval.seed, "split": "test", **gen},
                  self._run_eval_tasks, (lay.test_tasks.parent,), (lay.test_tasks,)),
@@ -648,11 +654,13 @@ class Pipeline:
         d = self.cfg.data
         r = generate_dataset(self.layout.train_data, episodes=d.train_episodes, seed=d.train_seed, split="train",
                              image_size=d.image_size, labels=d.labels, categories=d.categories,
-                             perturb_rate=d.perturb_rate, progress=self.progress)
+                             perturb_rate=d.perturb_rate, mistake_rate=d.mistake_rate, progress=self.progress)
         return {"episodes": r.n_episodes, "steps": r.n_steps, "decidable": r.n_decidable, "images": r.n_images,
                 "seeds": list(r.seeds), "split": r.split,
+                "mistakes": r.n_mistakes,
                 "line": f"{r.n_episodes} train-split episodes (seeds {r.seeds[0]}..{r.seeds[1]}), {r.n_steps} steps, "
-                        f"{r.n_decidable / max(1, r.n_steps):.0%} decidable from the frame"}
+                        f"{r.n_decidable / max(1, r.n_steps - r.n_mistakes):.0%} decidable from the frame"
+                        + (f", {r.n_mistakes} of them deliberate mistakes (recovery demonstrations)" if r.n_mistakes else "")}
 
     def _run_eval_tasks(self, resume: bool) -> dict[str, Any]:
         from svll.sim.generate import generate_dataset

@@ -188,3 +188,27 @@ def test_expert_recovers_from_states_a_random_policy_leaves() -> None:
                 if info.done:
                     break
             assert sim.done and sim.goal_satisfied(), (seed, category)
+
+
+@pytest.mark.parametrize("category", CATEGORIES)
+def test_recovery_demonstrations_recover_from_every_kind_of_mistake(category: str) -> None:
+    from svll.sim.episode import MAX_MISTAKES
+
+    kinds: set[tuple[str, bool]] = set()
+    for seed in range(80):
+        instance = make_instance(seed, category)
+        ep = run_expert(instance, perturb_rate=0.1, mistake_rate=0.3)
+        assert ep.success and ep.actions[-1] == "TaskCompleted()", (seed, category, ep.actions)
+        assert instance.task.goal_satisfied(_final_state(instance, ep.actions, 0.1))
+        mistakes = [s for s in ep.steps if s.mistake]
+        assert len(mistakes) <= MAX_MISTAKES
+        assert all(s.decision.action.verb != "TaskCompleted" for s in mistakes)
+        # every non-mistake step is the expert's own, and it never fails
+        assert all(s.result.executed for s in ep.steps if not s.mistake), (seed, ep.actions)
+        kinds |= {(s.decision.action.verb, s.result.executed) for s in mistakes}
+        assert ep == run_expert(instance, perturb_rate=0.1, mistake_rate=0.3)  # deterministic
+    assert ("Navigate", False) in kinds and ("Navigate", True) in kinds  # rejected and accepted slips
+    clean = run_expert(make_instance(0, category), perturb_rate=0.1)
+    assert not any(s.mistake for s in clean.steps)
+    with pytest.raises(Exception, match="mistake_rate"):
+        run_expert(make_instance(0, category), mistake_rate=1.5)

@@ -176,3 +176,36 @@ def test_stage1_then_stage2_train_on_generated_data(generated: Path, tiny_model_
                  progress=False)
     assert s2.report["data"]["train_steps"] == len(steps)
     assert all(e["loss"] == e["loss"] for e in s1.report["losses"] + s2.report["losses"])  # finite, logged
+
+
+def test_recovery_demonstrations_keep_mistakes_in_history_but_never_as_targets(tmp_path: Path) -> None:
+    from svll.data.filters import apply_filter
+
+    out = tmp_path / "rec"
+    res = _cli("sim", "generate", "--episodes", "16", "--out", str(out), "--mistake-rate", "0.3", "--no-progress")
+    assert res.returncode == 0, res.stderr
+    assert "deliberate mistakes, never targets" in res.stdout
+    loaded = read_embodied_reasoner(out / "train.json")
+    steps = loaded.steps
+    assert loaded.n_failed_actions == 0  # a rejected mistake is not a <|feedback|> turn: it stays in history
+    mistakes = [s for s in steps if s.meta.get("mistake")]
+    assert mistakes and any(s.meta["executed"] is False for s in mistakes)
+    by_episode: dict[str, list] = {}
+    for s in steps:
+        by_episode.setdefault(s.episode_id, []).append(s)
+    for ep in by_episode.values():
+        for prev, nxt in zip(ep, ep[1:]):
+            assert nxt.history == [*prev.history, prev.action]  # mistakes included
+    for name in ("spatial", "temporal"):
+        result = apply_filter(name, steps)
+        assert not any(s.meta.get("mistake") for s in result.kept)
+        assert result.n_dropped >= len(mistakes)
+    assert apply_filter("temporal", steps).n_kept == len(steps) - len(mistakes)
+    # the task list is the clean expert's: evaluation's SPL reference does not count mistakes
+    clean_dir = tmp_path / "clean"
+    assert _cli("sim", "generate", "--episodes", "16", "--out", str(clean_dir), "--no-progress").returncode == 0
+    assert (out / "tasks.jsonl").read_text() == (clean_dir / "tasks.jsonl").read_text()
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["mistake_rate"] == 0.3 and manifest["n_mistakes"] == len(mistakes)
+    res = _cli("sim", "generate", "--episodes", "2", "--out", str(tmp_path / "x"), "--mistake-rate", "2")
+    assert res.returncode != 0 and "--mistake-rate" in res.stderr

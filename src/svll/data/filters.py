@@ -8,6 +8,9 @@ Each filter is a pure predicate on a :class:`~svll.data.records.Step`, registere
   whose ``meta["decidable_from_frame"]`` is a bool uses that flag instead (the built-in
   simulator's expert sets it).
 - ``temporal`` (Stage 2): every step.
+
+Neither keeps a step whose ``meta["mistake"]`` is true: a recovery demonstration's deliberate
+mistake (``svll sim generate --mistake-rate``) is in the later steps' history, never a target.
 """
 
 from __future__ import annotations
@@ -50,6 +53,8 @@ def spatial(step: Step) -> bool:
     Raises:
         DataError: the action is not canonical text.
     """
+    if step.meta.get("mistake") is True:
+        return False
     flag = step.meta.get("decidable_from_frame")
     if isinstance(flag, bool):
         return flag
@@ -57,8 +62,8 @@ def spatial(step: Step) -> bool:
 
 
 def temporal(step: Step) -> bool:
-    """Keep every step (Stage 2 trains on the whole trajectory)."""
-    return True
+    """Keep every step (Stage 2 trains on the whole trajectory) but a deliberate mistake."""
+    return step.meta.get("mistake") is not True
 
 
 FILTERS: dict[str, Callable[[Step], bool]] = {"spatial": spatial, "temporal": temporal}

@@ -7,11 +7,12 @@ generator. It knows nothing about pixels: observations are :class:`~svll.sim.vie
 from __future__ import annotations
 
 import functools
+import random
 from dataclasses import dataclass, field
 
 from svll.actions import Action
 from svll.errors import SvllError
-from svll.sim.catalogue import OBJECTS, RECEPTACLES
+from svll.sim.catalogue import FIXTURES, OBJECTS, RECEPTACLES
 from svll.sim.expert import Belief, Decision, decide
 from svll.sim.rules import apply_action
 from svll.sim.scenes import Instance, sample_instance
@@ -20,6 +21,7 @@ from svll.sim.views import View, current_views
 from svll.sim.world import Scene, SimState, derive_rng
 
 __all__ = [
+    "MAX_MISTAKES",
     "MAX_PERTURBATIONS",
     "ExpertEpisode",
     "ExpertStep",
@@ -37,6 +39,9 @@ LENGTH_MARGIN = 6
 """An instance is redrawn when its unperturbed expert episode is longer than the step limit minus this."""
 
 MAX_ATTEMPTS = 64
+
+MAX_MISTAKES = 3
+"""At most this many deliberate mistakes in one recovery demonstration (see :func:`run_expert`)."""
 
 
 class SimError(SvllError):
@@ -193,11 +198,14 @@ class ExpertStep:
         views: the frames the expert saw before acting.
         decision: its action, thought and ``decidable_from_frame`` flag.
         result: what the action did.
+        mistake: a deliberate mistake of a recovery demonstration, not the expert's choice (never a
+            training target; the later steps' history holds it, as a policy's own slip would be).
     """
 
     views: tuple[View, ...]
     decision: Decision
     result: StepResult
+    mistake: bool = False
 
 
 @dataclass(frozen=True)
@@ -209,12 +217,14 @@ class ExpertEpisode:
         steps: the steps, ``TaskCompleted()`` last.
         success: the goal held when it ended with ``TaskCompleted()``.
         perturb_rate: the perturbation rate it ran with.
+        mistake_rate: the mistake rate it ran with.
     """
 
     instance: Instance
     steps: tuple[ExpertStep, ...]
     success: bool
     perturb_rate: float
+    mistake_rate: float = 0.0
 
     @property
     def actions(self) -> list[str]:
@@ -222,23 +232,49 @@ class ExpertEpisode:
         return [s.decision.action.text for s in self.steps]
 
 
-def run_expert(instance: Instance, *, perturb_rate: float = 0.0, max_steps: int | None = None) -> ExpertEpisode:
+def run_expert(
+    instance: Instance, *, perturb_rate: float = 0.0, max_steps: int | None = None, mistake_rate: float = 0.0
+) -> ExpertEpisode:
     """Play the expert on ``instance``.
+
+    With ``mistake_rate > 0`` the episode is a *recovery demonstration* (DART-style noise injection):
+    before an expert step, with that chance (at most :data:`MAX_MISTAKES` an episode), a mistake a
+    learnt policy typically makes is taken instead (:func:`mistake_action`: navigating to a plausible
+    receptacle not seen yet, repeating the previous action, or a detour to another seen receptacle),
+    whether or not the rules accept it; the expert then carries on from wherever that left it. The
+    mistake steps are marked (:attr:`ExpertStep.mistake`) so that training never imitates them,
+    while the later steps' history holds them, as closed-loop history holds a policy's own slips.
 
     Args:
         instance: the task in its room.
         perturb_rate: see :class:`Simulation`.
         max_steps: stop after this many actions (default: twice the category's step limit).
+        mistake_rate: the chance of a mistake before each expert step.
 
     Returns:
         The episode.
+
+    Raises:
+        SimError: ``mistake_rate`` outside [0, 1].
     """
+    if not 0.0 <= mistake_rate <= 1.0:
+        raise SimError(f"mistake_rate must be in [0, 1], got {mistake_rate}")
     sim = Simulation(instance, perturb_rate)
     limit = max_steps if max_steps is not None else 2 * STEP_LIMITS[instance.category]
     steps: list[ExpertStep] = []
     success = False
+    n_mistakes = 0
     while len(steps) < limit:
         views = sim.views()
+        if mistake_rate > 0.0 and n_mistakes < MAX_MISTAKES:
+            rng = derive_rng("svll.sim.mistake", instance.seed, instance.category, len(steps))
+            previous = steps[-1].decision.action if steps else None
+            slip = mistake_action(sim, previous, rng) if rng.random() < mistake_rate else None
+            if slip is not None:
+                n_mistakes += 1
+                result = sim.step(slip)
+                steps.append(ExpertStep(views, Decision(slip, MISTAKE_THOUGHT), result, mistake=True))
+                continue
         decision = sim.expert()
         satisfied = sim.goal_satisfied()
         result = sim.step(decision.action)
@@ -246,7 +282,40 @@ def run_expert(instance: Instance, *, perturb_rate: float = 0.0, max_steps: int 
         if result.done:
             success = satisfied
             break
-    return ExpertEpisode(instance, tuple(steps), success, perturb_rate)
+    return ExpertEpisode(instance, tuple(steps), success, perturb_rate, mistake_rate)
+
+
+MISTAKE_THOUGHT = "(A deliberate mistake of a recovery demonstration: not the expert's choice.)"
+
+
+def mistake_action(sim: Simulation, previous: Action | None, rng: random.Random) -> Action | None:
+    """A mistake a learnt policy typically makes in the current state, drawn with ``rng``.
+
+    One kind is drawn among those possible here: ``unseen`` (navigate to a receptacle the task's
+    objects may be in that the agent has not seen: the rules reject it), ``repeat`` (the previous
+    action, if any, again, unless it was ``Observe()``: at the same place this is usually rejected)
+    or ``detour`` (navigate to another seen receptacle: accepted, but no progress).
+    ``TaskCompleted()`` is never a mistake (it would end the episode).
+
+    Returns:
+        The action, or ``None`` when no kind applies.
+    """
+    b, task = sim.belief, sim.task
+    plausible = {r for a in task.atoms for r in _receptacles_for(a.target)}
+    kinds: dict[str, list[Action]] = {
+        "unseen": [Action("Navigate", r) for r in sorted(plausible - set(b.seen) - set(b.assumed))],
+        "repeat": [previous] if previous is not None and previous.verb not in ("Observe", "TaskCompleted") else [],
+        "detour": [Action("Navigate", r) for r in sorted(b.seen) if r != b.place],
+    }
+    options = [k for k in ("unseen", "repeat", "detour") if kinds[k]]
+    if not options:
+        return None
+    return rng.choice(kinds[rng.choice(options)])
+
+
+def _receptacles_for(target: str) -> tuple[str, ...]:
+    kind = OBJECTS.get(target) or FIXTURES.get(target)
+    return kind.receptacles if kind is not None else ()
 
 
 def make_instance(seed: int, category: str) -> Instance:

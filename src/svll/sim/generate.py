@@ -5,8 +5,9 @@
 - ``train.json``: a JSON list of ``{"id", "messages", "images", "step_meta"}`` records that
   :func:`svll.data.embodied_reasoner.read_embodied_reasoner` reads like real data. ``step_meta`` holds
   one object per step (assistant turn) with ``decidable_from_frame``, ``category``, ``subtype``,
-  ``task_id`` and ``perturbation`` (what changed on its own just before this step's frame, or null);
-  the reader puts it into each step's ``meta``.
+  ``task_id`` and ``perturbation`` (what changed on its own just before this step's frame, or null),
+  plus ``mistake: true`` and ``executed`` on the deliberate mistakes of recovery demonstrations
+  (``mistake_rate``); the reader puts it into each step's ``meta``.
 - ``images/<run>/<task_id>/<step>_<k>.png``: the frames (``<run>`` names the generation settings, so
   a rerun with other settings never overwrites files the previous ``train.json`` points to).
 - ``tasks.jsonl``: one task a line (:func:`task_line`), what evaluation replays
@@ -84,6 +85,8 @@ class GenerationReport:
         n_decidable: steps marked ``decidable_from_frame``.
         seeds: the first and last task seed.
         split: the split.
+        n_mistakes: deliberate mistakes of recovery demonstrations (steps marked ``mistake``,
+            included in ``n_steps``; never training targets).
     """
 
     out_dir: Path
@@ -93,6 +96,7 @@ class GenerationReport:
     n_decidable: int
     seeds: tuple[int, int]
     split: str
+    n_mistakes: int = 0
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
@@ -134,8 +138,13 @@ def episode_record(episode: ExpertEpisode, image_paths: list[list[str]]) -> dict
             )
         else:
             what = "these new images above (left, rear, right)" if len(paths) == 3 else "this new image above"
+            last = episode.steps[t - 1].result
+            # A rejected mistake is answered like any action (no <|feedback|> turn): it stays in the
+            # history, as a policy's own rejected action does in closed loop.
+            done = (f"Your previous \"{previous}\" could not be done: {last.feedback} You still see {what}."
+                    if not last.executed else f"After executing your previous \"{previous}\", you get {what}.")
             text = (
-                f"{tags}After executing your previous \"{previous}\", you get {what}.\nTo complete your task, "
+                f"{tags}{done}\nTo complete your task, "
                 "you can think step by step at first and then output your new action from the "
                 f"Available_Actions.\n{_FORMAT_TEXT}"
             )
@@ -152,6 +161,7 @@ def episode_record(episode: ExpertEpisode, image_paths: list[list[str]]) -> dict
                 "subtype": inst.task.subtype,
                 "task_id": task_id,
                 "perturbation": before,
+                **({"mistake": True, "executed": step.result.executed} if step.mistake else {}),
             }
         )
     return {"id": task_id, "messages": messages, "images": images, "step_meta": step_meta}
@@ -199,6 +209,7 @@ def generate_dataset(
     labels: bool = False,
     categories: Sequence[str] = CATEGORIES,
     perturb_rate: float = 0.1,
+    mistake_rate: float = 0.0,
     tasks_only: bool = False,
     progress: bool = True,
 ) -> GenerationReport:
@@ -214,6 +225,10 @@ def generate_dataset(
         categories: the categories to draw; the task of seed ``s`` has
             :func:`category_for_seed` ``(s, categories)``.
         perturb_rate: the perturbation rate (see :class:`~svll.sim.episode.Simulation`).
+        mistake_rate: record recovery demonstrations: the chance of a deliberate mistake before each
+            expert step (see :func:`~svll.sim.episode.run_expert`); marked ``mistake`` in
+            ``step_meta``, they are in later steps' history but never a training target. The task
+            list (``tasks.jsonl``) always holds the clean expert episode.
         tasks_only: write tasks.jsonl and manifest.json only (no images, no train.json): an
             evaluation task list.
         progress: show a progress bar (on a terminal).
@@ -235,6 +250,8 @@ def generate_dataset(
         raise SimError(f"--categories: a category is listed twice: {list(categories)}")
     if not 0.0 <= perturb_rate <= 1.0:
         raise SimError(f"--perturb-rate must be in [0, 1], got {perturb_rate}")
+    if not 0.0 <= mistake_rate <= 1.0:
+        raise SimError(f"--mistake-rate must be in [0, 1], got {mistake_rate}")
     try:
         size = frame_size(image_size)
     except ValueError as exc:
@@ -244,15 +261,19 @@ def generate_dataset(
     out.mkdir(parents=True, exist_ok=True)
     settings = dict(split=split, seed=seed, episodes=episodes, size=list(size), labels=labels,
                     categories=list(categories), perturb_rate=perturb_rate)
+    if mistake_rate:
+        settings["mistake_rate"] = mistake_rate  # absent when 0: earlier runs keep their names
     run = _run_name(**settings)
     records: list[dict[str, Any]] = []
     task_lines: list[str] = []
-    n_steps = n_images = n_decidable = 0
+    n_steps = n_images = n_decidable = n_mistakes = 0
     bar = tqdm(seeds, desc="svll sim generate", unit="episode", disable=None if progress else True)
     for s in bar:
         category = category_for_seed(s, categories)
-        episode = run_expert(make_instance(s, category), perturb_rate=perturb_rate)
-        if not episode.success:  # pragma: no cover - make_instance only returns solvable tasks
+        instance = make_instance(s, category)
+        clean = run_expert(instance, perturb_rate=perturb_rate)
+        episode = run_expert(instance, perturb_rate=perturb_rate, mistake_rate=mistake_rate) if mistake_rate else clean
+        if not (clean.success and episode.success):  # pragma: no cover - make_instance only returns solvable tasks
             raise SimError(f"the expert failed task {s}-{category}; please report this")
         task_id = f"{s}-{category}"
         paths: list[list[str]] = []
@@ -268,8 +289,9 @@ def generate_dataset(
                 n_images += len(rels)
             records.append(episode_record(episode, paths))
         n_steps += len(episode.steps)
-        n_decidable += sum(st.decision.decidable_from_frame for st in episode.steps)
-        line = task_line(episode, split=split, image_size=list(size))
+        n_decidable += sum(st.decision.decidable_from_frame for st in episode.steps if not st.mistake)
+        n_mistakes += sum(st.mistake for st in episode.steps)
+        line = task_line(clean, split=split, image_size=list(size))
         task_lines.append(json.dumps(line))
     bar.close()
 
@@ -278,11 +300,11 @@ def generate_dataset(
         _write_atomic(out / "train.json", json.dumps(records, ensure_ascii=False).encode("utf-8"))
     _write_atomic(out / "tasks.jsonl", ("\n".join(task_lines) + "\n").encode("utf-8"))
     manifest = dict(settings, run=run, tasks_only=tasks_only, n_episodes=episodes, n_steps=n_steps,
-                    n_images=n_images, n_decidable=n_decidable, seeds=[seeds[0], seeds[-1]])
+                    n_images=n_images, n_decidable=n_decidable, n_mistakes=n_mistakes, seeds=[seeds[0], seeds[-1]])
     _write_atomic(out / "manifest.json", json.dumps(manifest, indent=2).encode("utf-8"))
     if previous and previous != run and not tasks_only:
         shutil.rmtree(out / "images" / previous, ignore_errors=True)
-    return GenerationReport(out, episodes, n_steps, n_images, n_decidable, (seeds[0], seeds[-1]), split)
+    return GenerationReport(out, episodes, n_steps, n_images, n_decidable, (seeds[0], seeds[-1]), split, n_mistakes)
 
 
 def _previous_run(out: Path) -> str | None:
@@ -313,7 +335,8 @@ def contact_sheet(
 ) -> Image.Image:
     """The episode as one image: every step's frames, captioned with its action.
 
-    A caption reads ``t. Action`` and ends in ``*`` when the step is decidable from the frame; a
+    A caption reads ``t. Action`` and ends in ``*`` when the step is decidable from the frame, or in
+    ``(mistake)`` / ``(mistake, rejected)`` for a recovery demonstration's deliberate mistake; a
     perturbation that changed the frame is noted under it.
 
     Args:
@@ -336,6 +359,8 @@ def contact_sheet(
     for t, step in enumerate(episode.steps):
         frames = [f.resize((fw, fh), Image.NEAREST) for f in render_views(step.views, (w, h), labels=labels)]
         mark = " *" if step.decision.decidable_from_frame else ""
+        if step.mistake:
+            mark = " (mistake)" if step.result.executed else " (mistake, rejected)"
         note = episode.steps[t - 1].result.perturbation if t > 0 else None
         cells.append((frames, f"{t}. {step.decision.action.text}{mark}", f"({note})" if note else ""))
     rows: list[list[tuple[list[Image.Image], str, str]]] = [[]]
