@@ -4,7 +4,8 @@
 adapter, loaded over the base its ``svll_config.yaml`` names and merged for inference). The prompt is
 built by the training prompt builder (:func:`svll.data.prompts.build_messages` through
 :class:`~svll.data.collator.StepEncoder`), with the history channel blocked or full as the checkpoint's
-saved config says unless overridden. Decoding is constrained to the action grammar by default (not
+saved config says unless overridden, and with the system text it was trained with (``prompt.system``
+in that config; the built-in one when absent). Decoding is constrained to the action grammar by default (not
 for a checkpoint trained with thoughts, whose answer starts with free text).
 """
 
