@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 
 from svll.actions import Action
 from svll.errors import SvllError
-from svll.sim.catalogue import FIXTURES, OBJECTS, RECEPTACLES
-from svll.sim.expert import Belief, Decision, decide
+from svll.sim.catalogue import OBJECTS, RECEPTACLES
+from svll.sim.expert import Belief, Decision, decide, ranked_receptacles
 from svll.sim.rules import apply_action
 from svll.sim.scenes import Instance, sample_instance
 from svll.sim.tasks import STEP_LIMITS, Task
@@ -301,7 +301,7 @@ def mistake_action(sim: Simulation, previous: Action | None, rng: random.Random)
         The action, or ``None`` when no kind applies.
     """
     b, task = sim.belief, sim.task
-    plausible = {r for a in task.atoms for r in _receptacles_for(a.target)}
+    plausible = {r for a in task.atoms for r in ranked_receptacles(a.target)}
     kinds: dict[str, list[Action]] = {
         "unseen": [Action("Navigate", r) for r in sorted(plausible - set(b.seen) - set(b.assumed))],
         "repeat": [previous] if previous is not None and previous.verb not in ("Observe", "TaskCompleted") else [],
@@ -311,11 +311,6 @@ def mistake_action(sim: Simulation, previous: Action | None, rng: random.Random)
     if not options:
         return None
     return rng.choice(kinds[rng.choice(options)])
-
-
-def _receptacles_for(target: str) -> tuple[str, ...]:
-    kind = OBJECTS.get(target) or FIXTURES.get(target)
-    return kind.receptacles if kind is not None else ()
 
 
 def make_instance(seed: int, category: str) -> Instance:

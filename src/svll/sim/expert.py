@@ -22,7 +22,7 @@ from svll.sim.catalogue import FIXTURES, OBJECTS, RECEPTACLES
 from svll.sim.tasks import Atom, Task
 from svll.sim.views import View
 
-__all__ = ["Belief", "Decision", "decide", "frame_beliefs", "plan"]
+__all__ = ["Belief", "Decision", "decide", "frame_beliefs", "plan", "ranked_receptacles"]
 
 
 @dataclass
@@ -141,7 +141,8 @@ class Decision:
     decidable_from_frame: bool = False
 
 
-def _ranked(target: str) -> tuple[str, ...]:
+def ranked_receptacles(target: str) -> tuple[str, ...]:
+    """Where ``target`` (an object or fixture type) may be, most plausible first (the catalogue order)."""
     if target in OBJECTS:
         return OBJECTS[target].receptacles
     if target in FIXTURES:
@@ -158,7 +159,7 @@ def _go(b: Belief, receptacle: str, why: str) -> tuple[Action, str]:
 
 
 def _search(b: Belief, target: str) -> tuple[Action, str]:
-    ranked = _ranked(target)
+    ranked = ranked_receptacles(target)
     place = b.place
     if place in ranked and place not in b.visited and b.is_open.get(place) is False:
         return Action("Open", place), f"The {place} is closed and the {target} could be inside. I will open it and look."
