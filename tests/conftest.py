@@ -26,6 +26,34 @@ def tiny_model_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def reweighted_tiny(tmp_path_factory: pytest.TempPathFactory, tiny_model_dir: Path):
+    """A function ``(seed, name) -> Path``: the session's xs model with its weight matrices re-drawn at
+    std 0.3 from ``seed``, saved with its processor under a fresh ``name`` directory.
+
+    At the default init (std 0.02) a random model's greedy output is one action at every step;
+    larger weights make it depend on the image, the task and the history.
+    """
+
+    def make(seed: int, name: str) -> Path:
+        import torch
+
+        from svll.modeling import load_model_and_processor
+
+        model, processor = load_model_and_processor(str(tiny_model_dir))
+        gen = torch.Generator().manual_seed(seed)
+        with torch.no_grad():
+            for _, w in sorted(model.named_parameters()):
+                if w.dim() >= 2:
+                    w.copy_(torch.randn(w.shape, generator=gen) * 0.3)
+        out = tmp_path_factory.mktemp(name) / "model"
+        model.save_pretrained(out)
+        processor.save_pretrained(out)
+        return out
+
+    return make
+
+
+@pytest.fixture(scope="session")
 def tiny(tiny_model_dir: Path):
     """``(model, processor)`` loaded from :func:`tiny_model_dir` through the library's loader."""
     from svll.modeling import load_model_and_processor

@@ -51,23 +51,10 @@ def one_thread():
 
 
 @pytest.fixture(scope="module")
-def varied_tiny(tmp_path_factory, tiny_model_dir):
+def varied_tiny(reweighted_tiny):
     """The session's xs tiny model with weights re-drawn at std 0.3 (seed 1: on these four simulator
     tasks its greedy output varies, 15 distinct actions in 21; seed 0 says TaskCompleted() at once)."""
-    import torch
-
-    from svll.modeling import load_model_and_processor
-
-    model, processor = load_model_and_processor(str(tiny_model_dir))
-    gen = torch.Generator().manual_seed(1)
-    with torch.no_grad():
-        for _, w in sorted(model.named_parameters()):
-            if w.dim() >= 2:
-                w.copy_(torch.randn(w.shape, generator=gen) * 0.3)
-    out = tmp_path_factory.mktemp("serve_tiny") / "model"
-    model.save_pretrained(out)
-    processor.save_pretrained(out)
-    return out
+    return reweighted_tiny(1, "serve_tiny")
 
 
 class Stub:

@@ -252,24 +252,7 @@ def one_thread_fixture():
 
 
 @pytest.fixture(scope="session", name="varied_tiny_dir")
-def varied_tiny_dir_fixture(tmp_path_factory: pytest.TempPathFactory, tiny_model_dir: Path) -> Path:
-    """An ``xs`` tiny model with weights re-drawn at std 0.3 (seeded).
-
-    At the default init (std 0.02) a random model's greedy output is the same action at every step,
-    which would make "batched equals sequential" trivially true; larger weights make the output
-    depend on the image, the task and the history.
-    """
-    import torch
-
-    from svll.modeling import load_model_and_processor
-
-    model, processor = load_model_and_processor(str(tiny_model_dir))  # the session's xs model, re-drawn
-    gen = torch.Generator().manual_seed(0)
-    with torch.no_grad():
-        for _, w in sorted(model.named_parameters()):
-            if w.dim() >= 2:
-                w.copy_(torch.randn(w.shape, generator=gen) * 0.3)
-    out = tmp_path_factory.mktemp("tiny_varied") / "model"
-    model.save_pretrained(out)
-    processor.save_pretrained(out)
-    return out
+def varied_tiny_dir_fixture(reweighted_tiny) -> Path:
+    """An ``xs`` tiny model with weights re-drawn at std 0.3 (seed 0; see ``reweighted_tiny``), so that
+    "batched equals sequential" is not trivially true of a model that always says the same action."""
+    return reweighted_tiny(0, "tiny_varied")
