@@ -66,7 +66,7 @@ class TinySpec:
 TINY_SPECS: dict[str, TinySpec] = {
     # 0.30M parameters: a smoke-test model (trains a 4 x 256-token batch in tens of ms on 2 cores).
     "xs": TinySpec(64, 2, 4, 2, 128, (2, 3, 3), 32, 2, 2, 64, (1,)),
-    # 1.33M parameters: the CPU demo's default.
+    # 1.33M parameters: 3-4x the xs model's forward+backward time per batch on a CPU core.
     "s": TinySpec(128, 4, 4, 2, 384, (4, 6, 6), 64, 2, 2, 128, (1,)),
     # 4.92M parameters: slower, learns more.
     "m": TinySpec(256, 4, 8, 4, 768, (4, 6, 6), 128, 4, 4, 256, (1, 3)),
