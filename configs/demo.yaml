@@ -50,4 +50,4 @@ eval:
   seed: 0
   batch_size: 16
   temperature: 0.0
-  rows: [base, direct_stage2, stage1, stage2, stage3, expert, random, stage2_blank]
+  rows: [base, direct_stage2, stage1, stage2, stage3, expert, expert_history, random, stage2_blank]

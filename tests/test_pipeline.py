@@ -155,6 +155,9 @@ def test_miniature_pipeline_report_has_every_row_and_column(mini_run) -> None:
                     "## Training", "## Preference pairs", "counterf.", "## Steps"):
         assert section in report, section
     assert "Stage 3 (LoRA + Bias-DPO)" in report  # the Stage 3 vs Stage 2 verdict, whichever way it goes
+    history_expert = json.loads((out / "eval" / "expert_history.json").read_text())
+    assert history_expert["policy"] == "expert:history"
+    assert "With only a policy's inputs" in report
     for png in ("report.png", "loss_curves.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     summary = json.loads((out / "prefs" / "summary.json").read_text())
@@ -169,7 +172,7 @@ def test_rerun_skips_finished_steps(mini_run) -> None:
     again = _run(_mini(out), lines)
     assert _status(again) == {name: "skipped" for name in STEPS}
     assert {p.name: p.read_text() for p in (out / "steps").glob("*.done.json")} == markers
-    assert "17 done before, 0 to run" in lines[0]
+    assert f"{len(STEPS)} done before, 0 to run" in lines[0]
     assert again.seconds < 10
 
 
@@ -250,6 +253,6 @@ def test_cli_runs_the_tiny_pipeline(tmp_path: Path) -> None:
     assert "finished in" in done.stdout and str(out / "report.md") in done.stdout
     assert all((out / "eval" / f"{k}.json").is_file() for k in ROWS)
     again = subprocess.run([*cmd, "--from", "report"], capture_output=True, text=True, cwd=REPO)
-    assert again.returncode == 0 and "16 done before, 1 to run, from report" in again.stdout
+    assert again.returncode == 0 and f"{len(STEPS) - 1} done before, 1 to run, from report" in again.stdout
     bad = subprocess.run([*cmd, "stage2.overrides.train.lerning_rate=1"], capture_output=True, text=True, cwd=REPO)
     assert bad.returncode == 2 and "lerning_rate" in bad.stderr and "Traceback" not in bad.stderr

@@ -23,8 +23,10 @@ started marker has the same fingerprint and which left a checkpoint resumes from
 (``train.resume``).
 
 Rows (``eval.rows``) and their labels are the paper's: Base (zero-shot), Direct Stage 2, SVLL-Stage 1,
-SVLL-Stage 2, SVLL-Stage 3, plus the Expert and Random reference policies and the control
-"SVLL-Stage 2, images blanked" (the Stage-2 policy fed a black frame of the same size). Every row
+SVLL-Stage 2, SVLL-Stage 3, plus the Expert and Random reference policies, the reference "Expert,
+frame + history only" (the expert with a trained policy's inputs alone: the current frames and the
+action history, no memory of earlier frames; how much of the world such a policy can solve) and the
+control "SVLL-Stage 2, images blanked" (the Stage-2 policy fed a black frame of the same size). Every row
 runs on the same held-out tasks (test-split seeds, never trained on). A stage that no chosen row
 needs is not trained (Direct Stage 2 without its row; preferences and Stage 3 without the Stage-3 row).
 """
@@ -100,12 +102,15 @@ ROWS: dict[str, Row] = {
     "stage2": Row("SVLL-Stage 2", model="stage2"),
     "stage3": Row("SVLL-Stage 3", model="stage3"),
     "expert": Row("Expert", spec="expert"),
+    "expert_history": Row("Expert, frame + history only", spec="expert:history"),
     "random": Row("Random", spec="random"),
     "stage2_blank": Row("SVLL-Stage 2, images blanked", model="stage2", blank_images=True),
 }
 """Evaluation rows by key, in report order; results go to ``eval/<key>.json``."""
 
-RowKey = Literal["base", "direct_stage2", "stage1", "stage2", "stage3", "expert", "random", "stage2_blank"]
+RowKey = Literal[
+    "base", "direct_stage2", "stage1", "stage2", "stage3", "expert", "expert_history", "random", "stage2_blank"
+]
 
 STEPS: tuple[str, ...] = (
     "data", "eval_tasks", "base", "stage1", "stage2", "direct_stage2", "prefs", "stage3",
@@ -830,6 +835,12 @@ def findings(runs: dict[str, dict[str, Any]]) -> list[str]:
                      + ("the model learned far more than chance." if verdict == "higher"
                         else "not clearly above chance — this run shows plumbing, not learning."))
         out.append(line)
+        if "expert_history" in sr:
+            cap = sr["expert_history"]["value"]
+            share = f" {ROWS[best].label} reaches {sr[best]['value'] / cap:.0%} of that." if cap > 0 else ""
+            out.append(f"With only a policy's inputs (the current frames and the action history) the expert's "
+                       f"strategy reaches SR {_pct(sr['expert_history'])}; the full expert's success also rests on "
+                       f"what earlier frames showed.{share}")
     pairs = [("stage3", "stage2", "Stage 3 (LoRA + Bias-DPO)", "Stage 2"),
              ("stage2", "direct_stage2", "Stage 2 after Stage 1", "Direct Stage 2 (no Stage 1)"),
              ("stage2", "base", "Stage 2", "the zero-shot base")]

@@ -125,7 +125,7 @@ def test_module_function_policy_and_spec_errors(tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(tmp_path))
     policy = build_policy("userpkg.planners:done")
     assert policy.act([]) == []
-    for bad, match in [("nope", "unknown policy"), ("expert:3", "takes no argument"),
+    for bad, match in [("nope", "unknown policy"), ("expert:3", "use 'expert' or 'expert:history'"), ("random:1", "takes no argument"),
                        (f"{tmp_path}/absent.py:f", "no file"), ("userpkg.planners:missing", "no callable"),
                        ("no_such_module_xyz:f", "cannot import")]:
         with pytest.raises(SvllError, match=match):

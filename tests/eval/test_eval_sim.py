@@ -54,6 +54,24 @@ def test_random_is_far_below_the_expert():
     assert s["metrics"]["CVR"]["value"] > 0.0
 
 
+def test_history_only_expert_lies_between_random_and_the_expert():
+    setup = build_env("sim", EnvOptions(episodes=40, seed=0))
+    policy = build_policy("expert:history")
+    assert isinstance(policy, ExpertPolicy) and policy.memory == "history"
+    s = summarize(run_episodes(policy, setup.factory, setup.tasks, progress=False, batch_size=8))
+    assert 0.5 <= s["metrics"]["SR"]["value"] < 1.0
+    assert s["metrics"]["VAR"]["value"] < 1.0  # its guesses at places it has not seen are rejected
+
+
+def test_history_only_expert_needs_an_oracle_that_has_it():
+    from eval_fakes import FakeEnv, fake_tasks
+
+    from svll.errors import SvllError
+
+    with pytest.raises(SvllError, match="no history-only expert"):
+        run_episodes(ExpertPolicy(memory="history"), FakeEnv, fake_tasks(), progress=False)
+
+
 def test_tasks_file_from_sim_generate_through_the_cli(tmp_path):
     from svll.sim.generate import generate_dataset
 

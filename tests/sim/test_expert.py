@@ -9,6 +9,7 @@ from sim_helpers import make_kitchen, violation
 from svll.actions import Action
 from svll.envs.sim import SimEnv, sim_task
 from svll.sim.episode import Simulation, make_instance, run_expert
+from svll.sim.expert import ranked_receptacles
 from svll.sim.scenes import Instance
 from svll.sim.tasks import CATEGORIES, STEP_LIMITS, SUBTYPES, Atom, Task
 
@@ -212,3 +213,59 @@ def test_recovery_demonstrations_recover_from_every_kind_of_mistake(category: st
     assert not any(s.mistake for s in clean.steps)
     with pytest.raises(Exception, match="mistake_rate"):
         run_expert(make_instance(0, category), mistake_rate=1.5)
+
+
+# --- the expert with a trained policy's inputs only (frames + action history) ------------------------
+
+
+def test_simulation_history_records_every_action_and_whether_it_ran() -> None:
+    task = Task("search", "search", "Find the Pen.", (Atom("find", "Pen"),))
+    sim = Simulation(_kitchen_instance(task, Pen="Drawer"))
+    sim.step(None)
+    sim.step(Action("Navigate", "Desk"))  # not seen yet: rejected
+    sim.step(Action("Observe"))
+    assert sim.history == [(None, False), (Action("Navigate", "Desk"), False), (Action("Observe"), True)]
+
+
+def test_history_expert_guesses_plausible_places_then_looks_around() -> None:
+    task = Task("search", "search", "Find the Pen.", (Atom("find", "Pen"),))
+    sim = Simulation(_kitchen_instance(task, Pen="Drawer"))
+    trace = []
+    while not sim.done and len(trace) < 20:
+        action = sim.history_expert()
+        trace.append((action.text, sim.step(action).executed))
+    # Nothing in front fits a Pen: it tries the Pen's places in plausibility order (none in view,
+    # all rejected), then looks around and searches the Desk, then the Drawer, where the Pen is.
+    guesses = [f"Navigate({r})" for r in ranked_receptacles("Pen")]
+    assert trace == [(g, False) for g in guesses] + [
+        ("Observe()", True), ("Navigate(Desk)", True), ("Navigate(Drawer)", True), ("TaskCompleted()", True)]
+    assert sim.goal_satisfied()
+
+
+def test_history_expert_forgets_earlier_frames_but_not_its_actions() -> None:
+    # The Mug's places: CounterTop, Cabinet, DiningTable, SinkBasin, ... The entrance frame showed the
+    # SinkBasin; at the CounterTop (no Mug) the full expert remembers that, the history expert cannot.
+    task = Task("manipulation", "pick", "Grab the Mug.", (Atom("hold", "Mug"),))
+    sim = Simulation(_kitchen_instance(task, Mug="Cabinet"))
+    assert sim.history_expert() == sim.expert().action == Action("Navigate", "CounterTop")
+    sim.step(Action("Navigate", "CounterTop"))
+    assert sim.expert().action == Action("Navigate", "SinkBasin")
+    assert sim.history_expert() == Action("Navigate", "Cabinet")  # its next guess; the CounterTop is searched
+    sim.step(Action("Navigate", "Cabinet"))  # never seen: rejected
+    assert sim.history_expert() == Action("Navigate", "DiningTable")  # not in this room: it cannot know
+
+
+def test_history_expert_solves_most_tasks_but_fewer_than_the_expert() -> None:
+    solved = 0
+    n = 60
+    for seed in range(2_000_000, 2_000_000 + n):
+        category = CATEGORIES[seed % len(CATEGORIES)]
+        sim = Simulation(make_instance(seed, category), 0.1)
+        for _ in range(STEP_LIMITS[category]):
+            action = sim.history_expert()
+            satisfied = sim.goal_satisfied()
+            if sim.step(action).done:
+                solved += satisfied
+                break
+    # Measured: 82% of 300 test-split tasks (the full expert: 100%). Memory of earlier frames matters.
+    assert 0.6 * n <= solved < n

@@ -252,4 +252,5 @@ class SimEnv:
             place_ready=bool(place_ready),
             expert_action=sim.expert().action.text,
             state_key=state.key(),
+            history_expert_action=sim.history_expert().text,
         )

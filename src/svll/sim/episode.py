@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from svll.actions import Action
 from svll.errors import SvllError
 from svll.sim.catalogue import OBJECTS, RECEPTACLES
-from svll.sim.expert import Belief, Decision, decide, ranked_receptacles
+from svll.sim.expert import Belief, Decision, decide, history_belief, plan, ranked_receptacles
 from svll.sim.rules import apply_action
 from svll.sim.scenes import Instance, sample_instance
 from svll.sim.tasks import STEP_LIMITS, Task
@@ -77,6 +77,9 @@ class Simulation:
         perturb_rate: the chance, after each executed action, that a door at the agent's receptacle
             swings shut or an object in view there is moved elsewhere (at most
             :data:`MAX_PERTURBATIONS` an episode).
+
+    ``history`` holds ``(action, executed)`` for every action taken so far (``None`` for output that
+    did not parse).
     """
 
     instance: Instance
@@ -86,6 +89,7 @@ class Simulation:
     n_actions: int = field(init=False, default=0)
     n_perturbations: int = field(init=False, default=0)
     done: bool = field(init=False, default=False)
+    history: list[tuple[Action | None, bool]] = field(init=False, default_factory=list)
     _decision: Decision | None = field(init=False, default=None, repr=False)
 
     def __post_init__(self) -> None:
@@ -119,6 +123,12 @@ class Simulation:
             self._decision = decide(self.belief, self.instance.task, self.views(), self.instance.scene.receptacles)
         return self._decision
 
+    def history_expert(self) -> Action:
+        """The expert's choice with only a trained policy's inputs: the current frames and the
+        action history (:func:`~svll.sim.expert.history_belief`), no memory of earlier frames."""
+        belief = history_belief(self.views(), self.state.place, self.instance.task, self.history)
+        return plan(belief, self.instance.task)[0]
+
     def step(self, action: Action | None) -> StepResult:
         """Apply one action, then maybe a perturbation.
 
@@ -137,8 +147,10 @@ class Simulation:
         self.n_actions += 1
         self._decision = None
         if action is None:
+            self.history.append((None, False))
             return StepResult(None, False, "Invalid action: write one action such as Navigate(CounterTop).", False)
         outcome = apply_action(self.instance.scene, self.state, action)
+        self.history.append((action, outcome.executed))
         if not outcome.executed:
             return StepResult(action, False, outcome.feedback, False)
         if action.verb == "TaskCompleted":

@@ -11,10 +11,16 @@ A step is *decidable from the frame* when the expert's choice follows from the c
 task alone: the same action comes out when its memory is replaced by what the current frame shows
 (from the entrance frame, that is the whole memory; elsewhere, the choice must also agree with an
 agent that knows the whole room but has searched nothing the frame does not show).
+
+:func:`history_belief` is the memory of an agent that has only a trained policy's inputs, the
+current frames and its own action history (the paper's :math:`\\pi(a_t \\mid I_t, T, h_t)`): played
+through :func:`plan`, it is the "expert, frame + history only" reference, which measures how much of
+the world a policy with those inputs can solve at all.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from svll.actions import Action
@@ -22,7 +28,7 @@ from svll.sim.catalogue import FIXTURES, OBJECTS, RECEPTACLES
 from svll.sim.tasks import Atom, Task
 from svll.sim.views import View
 
-__all__ = ["Belief", "Decision", "decide", "frame_beliefs", "plan", "ranked_receptacles"]
+__all__ = ["Belief", "Decision", "decide", "frame_beliefs", "history_belief", "plan", "ranked_receptacles"]
 
 
 @dataclass
@@ -312,3 +318,50 @@ def decide(
     alternatives = frame_beliefs(views, belief.place, task, room)
     decidable = all(plan(alt, task)[0] == action for alt in alternatives)
     return Decision(action, thought, decidable)
+
+
+def history_belief(
+    views: tuple[View, ...], place: str | None, task: Task, history: Sequence[tuple[Action | None, bool]]
+) -> Belief:
+    """The memory of an agent that keeps its own actions but no earlier frame.
+
+    It knows what the current frames show, the effects of its executed actions (what it picked,
+    placed, opened and closed, where it went) and which navigations were rejected. It does not know
+    which receptacles earlier frames showed, so it takes every receptacle type of the catalogue for
+    reachable except those a rejected ``Navigate`` ruled out since its last ``Observe()``: :func:`plan`
+    then tries the most plausible places first, as the full expert does, and a guess that is not in
+    view costs one rejected action. A receptacle it went to counts as searched once it has left it.
+
+    Args:
+        views: the current frames.
+        place: where the agent is (``None`` at the entrance or after ``Observe()``).
+        task: the task.
+        history: ``(action, executed)`` for every action so far, oldest first (``None`` for output
+            that did not parse).
+
+    Returns:
+        The belief (a new object).
+    """
+    b = Belief(assumed=frozenset(task.named_receptacles))
+    went: set[str] = set()
+    ruled_out: set[str] = set()
+    observed = False
+    for action, executed in history:
+        if action is None:
+            continue
+        if not executed:
+            if action.verb == "Navigate" and action.arg is not None:
+                ruled_out.add(action.arg)
+            continue
+        if action.verb == "Navigate" and action.arg is not None:
+            went.add(action.arg)
+        elif action.verb == "Observe":
+            observed = True
+            ruled_out.clear()  # a place not seen before may be in view now
+        b.note(action)
+    b.seen = frozenset(r for r in RECEPTACLES if r not in ruled_out) | went
+    b.visited = frozenset(r for r in went if r != place)
+    last = next((a for a, ok in reversed(history) if a is not None and ok), None)
+    b.update(views, place, observed=last is not None and last.verb == "Observe")
+    b.observed = b.observed or observed
+    return b

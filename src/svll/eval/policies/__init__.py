@@ -7,12 +7,15 @@ spec                              policy
                                   constrained to the action grammar (:mod:`.hf`)
 ``openai:MODEL``                  an OpenAI-compatible chat-completions endpoint (:mod:`.openai_compat`)
 ``expert``                        the environment's expert (the only policy that sees the oracle)
+``expert:history``                the expert with only a trained policy's inputs: the current
+                                  frames and the action history, no memory of earlier frames
+                                  (the simulator's oracle only)
 ``random``                        uniform over the action grammar, seeded
 ``file.py:fn`` / ``pkg.mod:fn``   a user's planner ``fn(images, task, history) -> str``
 ================================  ==============================================================
 
 A policy sees the images, the task, the history and the known object types, never the oracle
-(except ``expert``). The model-backed kinds import torch or the network code only when built.
+(except the expert's). The model-backed kinds import torch or the network code only when built.
 """
 
 from __future__ import annotations
@@ -54,7 +57,9 @@ def _openai(arg: str, spec: str, options: PolicyOptions) -> Policy:
 
 
 def _expert(arg: str, spec: str, options: PolicyOptions) -> Policy:
-    return ExpertPolicy(name=spec)
+    if arg not in ("", "history"):
+        raise SvllError(f"policy {spec!r}: use 'expert' or 'expert:history'")
+    return ExpertPolicy(name=spec, memory="history" if arg else "full")
 
 
 def _random(arg: str, spec: str, options: PolicyOptions) -> Policy:
@@ -83,9 +88,9 @@ def build_policy(spec: str, options: PolicyOptions | None = None) -> Policy:
     options = options or PolicyOptions()
     kind, sep, arg = spec.partition(":")
     if kind in POLICIES and (sep or kind in ("expert", "random")):
-        if kind in ("expert", "random") and arg:
+        if kind == "random" and arg:
             raise SvllError(f"policy {kind!r} takes no argument, got {spec!r}")
         return POLICIES[kind](arg, spec, options)
     if ":" in spec:
         return CallablePolicy(load_callable(spec), name=spec)
-    raise SvllError(f"unknown policy {spec!r}; use hf:PATH, openai:MODEL, expert, random or file.py:function")
+    raise SvllError(f"unknown policy {spec!r}; use hf:PATH, openai:MODEL, expert, expert:history, random or file.py:function")

@@ -9,7 +9,7 @@ import random
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from svll.errors import SvllError
 from svll.eval.policies.base import PolicyInput
@@ -19,19 +19,39 @@ __all__ = ["CallablePolicy", "ExpertPolicy", "RandomPolicy", "load_callable"]
 
 
 class ExpertPolicy:
-    """The environment's expert: the oracle's ``expert_action`` (the only policy that sees the oracle)."""
+    """The environment's expert (the only policy that sees the oracle).
+
+    Args:
+        name: the policy's name in results.
+        memory: ``"full"``: the oracle's ``expert_action``, which remembers everything the agent has
+            seen; ``"history"``: its ``history_expert_action``, the expert with only a trained
+            policy's inputs (current frames and action history), a reference for how much of the
+            world such a policy can solve at all.
+    """
 
     uses_oracle = True
 
-    def __init__(self, name: str = "expert") -> None:
+    def __init__(self, name: str = "expert", memory: Literal["full", "history"] = "full") -> None:
+        if memory not in ("full", "history"):
+            raise SvllError(f"expert memory must be 'full' or 'history', got {memory!r}")
         self.name = name
+        self.memory = memory
 
     def act(self, inputs: Sequence[PolicyInput]) -> list[str]:
         out = []
         for inp in inputs:
             if inp.oracle is None:
                 raise SvllError("the expert policy needs the environment's oracle")
-            out.append(inp.oracle.expert_action)
+            if self.memory == "full":
+                out.append(inp.oracle.expert_action)
+                continue
+            action = inp.oracle.history_expert_action
+            if action is None:
+                raise SvllError(
+                    f"policy {self.name!r}: this environment's oracle has no history-only expert "
+                    "(only the built-in simulator has one)"
+                )
+            out.append(action)
         return out
 
 
