@@ -4,7 +4,9 @@
 # evaluated closed-loop on the same held-out test-split tasks. Aimed at under 20 minutes on 2 CPU cores.
 # Tuned on val-split tasks, never on the test split: batch 8 learnt more per second than 4 or 16, the
 # xs model more per step than wider or deeper ones, a short system text halves the prompt, and a
-# from-scratch vision encoder trains (freeze.vision_encoder: false). Measured results: README "Measured".
+# from-scratch vision encoder trains (freeze.vision_encoder: false), and more steps keep helping (the
+# Direct Stage 2 recipe: 0.59 -> 0.67 next-action accuracy from 4,000 to 8,000 steps), so Stage 2 gets
+# what the 20 minutes leave. Measured results: README "Measured".
 # Every value is a knob: override any key as key=value, e.g.
 #   svll pipeline --config configs/demo.yaml stage2.overrides.train.max_steps=1000 eval.episodes=100
 output_dir: runs/demo
@@ -31,7 +33,7 @@ stage2:
     freeze: {vision_encoder: false}
     prompt: {system: "Next action."}
     data: {eval_fraction: 0.05}
-    train: {max_steps: 3000, batch_size: 8, learning_rate: 2.0e-3, warmup_ratio: 0.05, lr_scheduler: cosine,
+    train: {max_steps: 4000, batch_size: 8, learning_rate: 2.0e-3, warmup_ratio: 0.05, lr_scheduler: cosine,
             logging_steps: 100, save_steps: 1000, save_total_limit: 1, dataloader_workers: 1}
 direct_stage2:
   overrides: {}            # the ablation differs from Stage 2 only in starting from the base
