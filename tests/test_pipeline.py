@@ -157,7 +157,7 @@ def test_miniature_pipeline_report_has_every_row_and_column(mini_run) -> None:
     assert "Stage 3 (LoRA + Bias-DPO)" in report  # the Stage 3 vs Stage 2 verdict, whichever way it goes
     history_expert = json.loads((out / "eval" / "expert_history.json").read_text())
     assert history_expert["policy"] == "expert:history"
-    assert "With only a policy's inputs" in report
+    assert "With exactly a policy's inputs" in report
     for png in ("report.png", "loss_curves.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     summary = json.loads((out / "prefs" / "summary.json").read_text())

@@ -24,8 +24,9 @@ started marker has the same fingerprint and which left a checkpoint resumes from
 
 Rows (``eval.rows``) and their labels are the paper's: Base (zero-shot), Direct Stage 2, SVLL-Stage 1,
 SVLL-Stage 2, SVLL-Stage 3, plus the Expert and Random reference policies, the reference "Expert,
-frame + history only" (the expert with a trained policy's inputs alone: the current frames and the
-action history, no memory of earlier frames; how much of the world such a policy can solve) and the
+frame + history only" (the expert with exactly a trained policy's inputs: the current frames and the
+action list, no earlier frame, no word of which actions were rejected; how much of the held-out set
+such a policy can solve without remembering frames) and the
 control "SVLL-Stage 2, images blanked" (the Stage-2 policy fed a black frame of the same size). Every row
 runs on the same held-out tasks (test-split seeds, never trained on). A stage that no chosen row
 needs is not trained (Direct Stage 2 without its row; preferences and Stage 3 without the Stage-3 row).
@@ -838,7 +839,7 @@ def findings(runs: dict[str, dict[str, Any]]) -> list[str]:
         if "expert_history" in sr:
             cap = sr["expert_history"]["value"]
             share = f" {ROWS[best].label} reaches {sr[best]['value'] / cap:.0%} of that." if cap > 0 else ""
-            out.append(f"With only a policy's inputs (the current frames and the action history) the expert's "
+            out.append(f"With exactly a policy's inputs (the current frames and the action list) the expert's "
                        f"strategy reaches SR {_pct(sr['expert_history'])}; the full expert's success also rests on "
                        f"what earlier frames showed.{share}")
     pairs = [("stage3", "stage2", "Stage 3 (LoRA + Bias-DPO)", "Stage 2"),

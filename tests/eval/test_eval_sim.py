@@ -59,7 +59,7 @@ def test_history_only_expert_lies_between_random_and_the_expert():
     policy = build_policy("expert:history")
     assert isinstance(policy, ExpertPolicy) and policy.memory == "history"
     s = summarize(run_episodes(policy, setup.factory, setup.tasks, progress=False, batch_size=8))
-    assert 0.5 <= s["metrics"]["SR"]["value"] < 1.0
+    assert 0.3 <= s["metrics"]["SR"]["value"] < 0.8
     assert s["metrics"]["VAR"]["value"] < 1.0  # its guesses at places it has not seen are rejected
 
 

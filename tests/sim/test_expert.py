@@ -9,7 +9,7 @@ from sim_helpers import make_kitchen, violation
 from svll.actions import Action
 from svll.envs.sim import SimEnv, sim_task
 from svll.sim.episode import Simulation, make_instance, run_expert
-from svll.sim.expert import ranked_receptacles
+from svll.sim.expert import history_belief, ranked_receptacles
 from svll.sim.scenes import Instance
 from svll.sim.tasks import CATEGORIES, STEP_LIMITS, SUBTYPES, Atom, Task
 
@@ -218,13 +218,13 @@ def test_recovery_demonstrations_recover_from_every_kind_of_mistake(category: st
 # --- the expert with a trained policy's inputs only (frames + action history) ------------------------
 
 
-def test_simulation_history_records_every_action_and_whether_it_ran() -> None:
+def test_simulation_history_lists_actions_as_a_policy_history_does() -> None:
     task = Task("search", "search", "Find the Pen.", (Atom("find", "Pen"),))
     sim = Simulation(_kitchen_instance(task, Pen="Drawer"))
-    sim.step(None)
-    sim.step(Action("Navigate", "Desk"))  # not seen yet: rejected
+    sim.step(None)  # unparseable output: left out
+    sim.step(Action("Navigate", "Desk"))  # not seen yet: rejected, but listed
     sim.step(Action("Observe"))
-    assert sim.history == [(None, False), (Action("Navigate", "Desk"), False), (Action("Observe"), True)]
+    assert sim.history == [Action("Navigate", "Desk"), Action("Observe")]
 
 
 def test_history_expert_guesses_plausible_places_then_looks_around() -> None:
@@ -235,7 +235,8 @@ def test_history_expert_guesses_plausible_places_then_looks_around() -> None:
         action = sim.history_expert()
         trace.append((action.text, sim.step(action).executed))
     # Nothing in front fits a Pen: it tries the Pen's places in plausibility order (none in view,
-    # all rejected), then looks around and searches the Desk, then the Drawer, where the Pen is.
+    # all rejected, which it is not told), then looks around and, every place tried, starts over:
+    # the Desk, then the Drawer, where the Pen is.
     guesses = [f"Navigate({r})" for r in ranked_receptacles("Pen")]
     assert trace == [(g, False) for g in guesses] + [
         ("Observe()", True), ("Navigate(Desk)", True), ("Navigate(Drawer)", True), ("TaskCompleted()", True)]
@@ -253,6 +254,9 @@ def test_history_expert_forgets_earlier_frames_but_not_its_actions() -> None:
     assert sim.history_expert() == Action("Navigate", "Cabinet")  # its next guess; the CounterTop is searched
     sim.step(Action("Navigate", "Cabinet"))  # never seen: rejected
     assert sim.history_expert() == Action("Navigate", "DiningTable")  # not in this room: it cannot know
+    # Holding nothing though the history says Pick(Mug): the frame (no object in the corner) wins.
+    sim.step(Action("Pick", "Mug"))  # rejected: no Mug here
+    assert not history_belief(sim.views(), sim.state.place, task, sim.history).held
 
 
 def test_history_expert_solves_most_tasks_but_fewer_than_the_expert() -> None:
@@ -267,5 +271,5 @@ def test_history_expert_solves_most_tasks_but_fewer_than_the_expert() -> None:
             if sim.step(action).done:
                 solved += satisfied
                 break
-    # Measured: 82% of 300 test-split tasks (the full expert: 100%). Memory of earlier frames matters.
-    assert 0.6 * n <= solved < n
+    # Measured: 51% of 300 test-split tasks (the full expert: 100%). Memory of earlier frames matters.
+    assert 0.3 * n <= solved < 0.8 * n

@@ -99,9 +99,9 @@ class Oracle:
             is ready (open if openable).
         expert_action: the canonical action the expert takes from this state.
         state_key: a hash of the current world state (as in :class:`StepInfo`).
-        history_expert_action: the expert's action when it has only a trained policy's inputs
-            (the current frames and the action history, no memory of earlier frames), or ``None``
-            where the environment cannot tell (only the simulator can).
+        history_expert_action: the expert's action when it has exactly a trained policy's inputs
+            (the current frames and the action list: no earlier frame, no word of which actions were
+            rejected), or ``None`` where the environment cannot tell (only the simulator can).
     """
 
     goal_satisfied: bool

@@ -78,8 +78,8 @@ class Simulation:
             swings shut or an object in view there is moved elsewhere (at most
             :data:`MAX_PERTURBATIONS` an episode).
 
-    ``history`` holds ``(action, executed)`` for every action taken so far (``None`` for output that
-    did not parse).
+    ``history`` lists every action taken so far, executed or not (output that did not parse left
+    out), as a policy's history lists them.
     """
 
     instance: Instance
@@ -89,7 +89,7 @@ class Simulation:
     n_actions: int = field(init=False, default=0)
     n_perturbations: int = field(init=False, default=0)
     done: bool = field(init=False, default=False)
-    history: list[tuple[Action | None, bool]] = field(init=False, default_factory=list)
+    history: list[Action] = field(init=False, default_factory=list)
     _decision: Decision | None = field(init=False, default=None, repr=False)
 
     def __post_init__(self) -> None:
@@ -125,7 +125,8 @@ class Simulation:
 
     def history_expert(self) -> Action:
         """The expert's choice with only a trained policy's inputs: the current frames and the
-        action history (:func:`~svll.sim.expert.history_belief`), no memory of earlier frames."""
+        action history (:func:`~svll.sim.expert.history_belief`), no memory of earlier frames and no
+        word of which actions were rejected."""
         belief = history_belief(self.views(), self.state.place, self.instance.task, self.history)
         return plan(belief, self.instance.task)[0]
 
@@ -147,10 +148,9 @@ class Simulation:
         self.n_actions += 1
         self._decision = None
         if action is None:
-            self.history.append((None, False))
             return StepResult(None, False, "Invalid action: write one action such as Navigate(CounterTop).", False)
         outcome = apply_action(self.instance.scene, self.state, action)
-        self.history.append((action, outcome.executed))
+        self.history.append(action)
         if not outcome.executed:
             return StepResult(action, False, outcome.feedback, False)
         if action.verb == "TaskCompleted":

@@ -12,10 +12,10 @@ task alone: the same action comes out when its memory is replaced by what the cu
 (from the entrance frame, that is the whole memory; elsewhere, the choice must also agree with an
 agent that knows the whole room but has searched nothing the frame does not show).
 
-:func:`history_belief` is the memory of an agent that has only a trained policy's inputs, the
-current frames and its own action history (the paper's :math:`\\pi(a_t \\mid I_t, T, h_t)`): played
-through :func:`plan`, it is the "expert, frame + history only" reference, which measures how much of
-the world a policy with those inputs can solve at all.
+:func:`history_belief` is the memory of an agent that has exactly a trained policy's inputs, the
+current frames and the list of its actions (the paper's :math:`\\pi(a_t \\mid I_t, T, h_t)`): played
+through :func:`plan`, it is the "expert, frame + history only" reference: how much of the world the
+expert's strategy solves with those inputs, remembering no frame (a reference, not a bound).
 """
 
 from __future__ import annotations
@@ -320,48 +320,35 @@ def decide(
     return Decision(action, thought, decidable)
 
 
-def history_belief(
-    views: tuple[View, ...], place: str | None, task: Task, history: Sequence[tuple[Action | None, bool]]
-) -> Belief:
-    """The memory of an agent that keeps its own actions but no earlier frame.
+def history_belief(views: tuple[View, ...], place: str | None, task: Task, history: Sequence[Action]) -> Belief:
+    """The memory of an agent that has exactly a trained policy's inputs: the current frames and the
+    list of its actions so far, with no earlier frame and no word of which actions were rejected.
 
-    It knows what the current frames show, the effects of its executed actions (what it picked,
-    placed, opened and closed, where it went) and which navigations were rejected. It does not know
-    which receptacles earlier frames showed, so it takes every receptacle type of the catalogue for
-    reachable except those a rejected ``Navigate`` ruled out since its last ``Observe()``: :func:`plan`
-    then tries the most plausible places first, as the full expert does, and a guess that is not in
-    view costs one rejected action. A receptacle it went to counts as searched once it has left it.
+    It takes every action in the history as done (what it picked, placed, opened, closed, where it
+    went); the current frames then correct what they show (the held object, the door and the objects
+    here). It does not know which receptacles earlier frames showed, so it takes every receptacle type
+    of the catalogue for reachable: :func:`plan` then tries the most plausible places first, as the
+    full expert does, and a guess it has not seen costs a rejected action. A receptacle it headed for
+    counts as searched once it is elsewhere.
 
     Args:
         views: the current frames.
         place: where the agent is (``None`` at the entrance or after ``Observe()``).
         task: the task.
-        history: ``(action, executed)`` for every action so far, oldest first (``None`` for output
-            that did not parse).
+        history: the actions taken so far, oldest first, executed or not (a policy's ``h_t``).
 
     Returns:
         The belief (a new object).
     """
     b = Belief(assumed=frozenset(task.named_receptacles))
     went: set[str] = set()
-    ruled_out: set[str] = set()
-    observed = False
-    for action, executed in history:
-        if action is None:
-            continue
-        if not executed:
-            if action.verb == "Navigate" and action.arg is not None:
-                ruled_out.add(action.arg)
-            continue
+    for action in history:
         if action.verb == "Navigate" and action.arg is not None:
             went.add(action.arg)
-        elif action.verb == "Observe":
-            observed = True
-            ruled_out.clear()  # a place not seen before may be in view now
         b.note(action)
-    b.seen = frozenset(r for r in RECEPTACLES if r not in ruled_out) | went
+    b.seen = frozenset(RECEPTACLES) | went
     b.visited = frozenset(r for r in went if r != place)
-    last = next((a for a, ok in reversed(history) if a is not None and ok), None)
-    b.update(views, place, observed=last is not None and last.verb == "Observe")
-    b.observed = b.observed or observed
+    observed = any(a.verb == "Observe" for a in history)
+    b.update(views, place, observed=bool(history) and history[-1].verb == "Observe")
+    b.observed = observed
     return b

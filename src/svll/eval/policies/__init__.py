@@ -7,9 +7,9 @@ spec                              policy
                                   constrained to the action grammar (:mod:`.hf`)
 ``openai:MODEL``                  an OpenAI-compatible chat-completions endpoint (:mod:`.openai_compat`)
 ``expert``                        the environment's expert (the only policy that sees the oracle)
-``expert:history``                the expert with only a trained policy's inputs: the current
-                                  frames and the action history, no memory of earlier frames
-                                  (the simulator's oracle only)
+``expert:history``                the expert with exactly a trained policy's inputs: the current
+                                  frames and the action list, no earlier frame, no word of which
+                                  actions were rejected (the simulator's oracle only)
 ``random``                        uniform over the action grammar, seeded
 ``file.py:fn`` / ``pkg.mod:fn``   a user's planner ``fn(images, task, history) -> str``
 ================================  ==============================================================

@@ -24,9 +24,9 @@ class ExpertPolicy:
     Args:
         name: the policy's name in results.
         memory: ``"full"``: the oracle's ``expert_action``, which remembers everything the agent has
-            seen; ``"history"``: its ``history_expert_action``, the expert with only a trained
-            policy's inputs (current frames and action history), a reference for how much of the
-            world such a policy can solve at all.
+            seen; ``"history"``: its ``history_expert_action``, the expert with exactly a trained
+            policy's inputs (the current frames and the action list), a reference for how much of
+            the world can be solved without remembering frames.
     """
 
     uses_oracle = True
