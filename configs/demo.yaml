@@ -6,7 +6,8 @@
 # xs model more per step than wider or deeper ones, a short system text halves the prompt, and a
 # from-scratch vision encoder trains (freeze.vision_encoder: false), and more steps keep helping (the
 # Direct Stage 2 recipe: 0.59 -> 0.67 next-action accuracy from 4,000 to 8,000 steps), so Stage 2 gets
-# what the 20 minutes leave. Measured results: README "Measured".
+# most of the 20 minutes: Stage 1 1,500 steps, Stage 2 and Direct Stage 2 3,500 each (the CPU's speed
+# varies: a run with 2,500 / 4,000 / 4,000 took 21 min with the install). Measured: README "Measured".
 # Every value is a knob: override any key as key=value, e.g.
 #   svll pipeline --config configs/demo.yaml stage2.overrides.train.max_steps=1000 eval.episodes=100
 output_dir: runs/demo
@@ -25,7 +26,7 @@ stage1:
     freeze: {vision_encoder: false}      # a random encoder has nothing to keep: it trains too
     prompt: {system: "Next action."}     # the built-in system text is ~80 of ~170 prompt tokens
     data: {eval_fraction: 0.05}          # held-out training episodes for next-action accuracy
-    train: {max_steps: 2500, batch_size: 8, learning_rate: 2.0e-3, warmup_ratio: 0.05, lr_scheduler: cosine,
+    train: {max_steps: 1500, batch_size: 8, learning_rate: 2.0e-3, warmup_ratio: 0.05, lr_scheduler: cosine,
             logging_steps: 100, save_steps: 1000, save_total_limit: 1, dataloader_workers: 1}
 stage2:
   config: configs/tiny/stage2.yaml
@@ -33,7 +34,7 @@ stage2:
     freeze: {vision_encoder: false}
     prompt: {system: "Next action."}
     data: {eval_fraction: 0.05}
-    train: {max_steps: 4000, batch_size: 8, learning_rate: 2.0e-3, warmup_ratio: 0.05, lr_scheduler: cosine,
+    train: {max_steps: 3500, batch_size: 8, learning_rate: 2.0e-3, warmup_ratio: 0.05, lr_scheduler: cosine,
             logging_steps: 100, save_steps: 1000, save_total_limit: 1, dataloader_workers: 1}
 direct_stage2:
   overrides: {}            # the ablation differs from Stage 2 only in starting from the base
