@@ -259,7 +259,7 @@ def test_history_expert_forgets_earlier_frames_but_not_its_actions() -> None:
     assert not history_belief(sim.views(), sim.state.place, task, sim.history).held
 
 
-def test_history_expert_solves_most_tasks_but_fewer_than_the_expert() -> None:
+def test_history_expert_solves_about_half_the_tasks_the_expert_solves() -> None:
     solved = 0
     n = 60
     for seed in range(2_000_000, 2_000_000 + n):

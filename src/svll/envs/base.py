@@ -13,6 +13,7 @@ same code. This module imports neither torch nor transformers.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -99,9 +100,11 @@ class Oracle:
             is ready (open if openable).
         expert_action: the canonical action the expert takes from this state.
         state_key: a hash of the current world state (as in :class:`StepInfo`).
-        history_expert_action: the expert's action when it has exactly a trained policy's inputs
-            (the current frames and the action list: no earlier frame, no word of which actions were
-            rejected), or ``None`` where the environment cannot tell (only the simulator can).
+        history_expert: computes the expert's action when it has exactly a trained policy's
+            inputs (the current frames and the action list: no earlier frame, no word of which
+            actions were rejected) for this state, on demand (only the policy that plays it pays
+            for it); ``None`` where the environment cannot tell (only the simulator can). See
+            :attr:`history_expert_action`.
     """
 
     goal_satisfied: bool
@@ -112,7 +115,12 @@ class Oracle:
     place_ready: bool
     expert_action: str
     state_key: str
-    history_expert_action: str | None = None
+    history_expert: Callable[[], str] | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def history_expert_action(self) -> str | None:
+        """The history-only expert's canonical action from this state, or ``None`` (see ``history_expert``)."""
+        return self.history_expert() if self.history_expert is not None else None
 
 
 @runtime_checkable

@@ -18,6 +18,7 @@ from svll.envs.base import EnvTask, Observation, Oracle, StepInfo
 from svll.errors import DataError
 from svll.sim.catalogue import FIXTURES, SIM_TYPES
 from svll.sim.episode import SimError, Simulation, make_instance
+from svll.sim.expert import history_plan
 from svll.sim.render import frame_size, render_views
 from svll.sim.tasks import CATEGORIES
 from svll.sim.views import View
@@ -231,9 +232,11 @@ class SimEnv:
                 ready = obj in state.visible_at(place) and state.held is None
             elif atom.kind == "on":
                 ready = obj == place or (obj in FIXTURES and scene.fixtures.get(obj) == place)
+        views = sim.views()
+        history = tuple(sim.history)
         elsewhere = None
         if obj is not None:
-            for view in sim.views():
+            for view in views:
                 for rv in view.receptacles:
                     if rv.name == place:
                         continue
@@ -252,5 +255,6 @@ class SimEnv:
             place_ready=bool(place_ready),
             expert_action=sim.expert().action.text,
             state_key=state.key(),
-            history_expert_action=sim.history_expert().text,
+            # Bound to this state's frames and history; computed only if a policy asks.
+            history_expert=lambda: history_plan(views, place, task, history).text,
         )

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from svll.actions import Action
 from svll.errors import SvllError
 from svll.sim.catalogue import OBJECTS, RECEPTACLES
-from svll.sim.expert import Belief, Decision, decide, history_belief, plan, ranked_receptacles
+from svll.sim.expert import Belief, Decision, decide, history_plan, ranked_receptacles
 from svll.sim.rules import apply_action
 from svll.sim.scenes import Instance, sample_instance
 from svll.sim.tasks import STEP_LIMITS, Task
@@ -127,8 +127,7 @@ class Simulation:
         """The expert's choice with only a trained policy's inputs: the current frames and the
         action history (:func:`~svll.sim.expert.history_belief`), no memory of earlier frames and no
         word of which actions were rejected."""
-        belief = history_belief(self.views(), self.state.place, self.instance.task, self.history)
-        return plan(belief, self.instance.task)[0]
+        return history_plan(self.views(), self.state.place, self.instance.task, self.history)
 
     def step(self, action: Action | None) -> StepResult:
         """Apply one action, then maybe a perturbation.

@@ -28,7 +28,9 @@ from svll.sim.catalogue import FIXTURES, OBJECTS, RECEPTACLES
 from svll.sim.tasks import Atom, Task
 from svll.sim.views import View
 
-__all__ = ["Belief", "Decision", "decide", "frame_beliefs", "history_belief", "plan", "ranked_receptacles"]
+__all__ = [
+    "Belief", "Decision", "decide", "frame_beliefs", "history_belief", "history_plan", "plan", "ranked_receptacles",
+]
 
 
 @dataclass
@@ -348,7 +350,11 @@ def history_belief(views: tuple[View, ...], place: str | None, task: Task, histo
         b.note(action)
     b.seen = frozenset(RECEPTACLES) | went
     b.visited = frozenset(r for r in went if r != place)
-    observed = any(a.verb == "Observe" for a in history)
-    b.update(views, place, observed=bool(history) and history[-1].verb == "Observe")
-    b.observed = observed
+    b.update(views, place)
+    b.observed = any(a.verb == "Observe" for a in history)
     return b
+
+
+def history_plan(views: tuple[View, ...], place: str | None, task: Task, history: Sequence[Action]) -> Action:
+    """The expert's action from :func:`history_belief` (the "frame + history only" reference)."""
+    return plan(history_belief(views, place, task, history), task)[0]

@@ -63,6 +63,8 @@ def _expert(arg: str, spec: str, options: PolicyOptions) -> Policy:
 
 
 def _random(arg: str, spec: str, options: PolicyOptions) -> Policy:
+    if arg:
+        raise SvllError(f"policy 'random' takes no argument, got {spec!r}")
     return RandomPolicy(seed=options.seed, name=spec)
 
 
@@ -88,8 +90,6 @@ def build_policy(spec: str, options: PolicyOptions | None = None) -> Policy:
     options = options or PolicyOptions()
     kind, sep, arg = spec.partition(":")
     if kind in POLICIES and (sep or kind in ("expert", "random")):
-        if kind == "random" and arg:
-            raise SvllError(f"policy {kind!r} takes no argument, got {spec!r}")
         return POLICIES[kind](arg, spec, options)
     if ":" in spec:
         return CallablePolicy(load_callable(spec), name=spec)
