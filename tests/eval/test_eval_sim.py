@@ -63,6 +63,18 @@ def test_history_only_expert_lies_between_random_and_the_expert():
     assert s["metrics"]["VAR"]["value"] < 1.0  # its guesses at places it has not seen are rejected
 
 
+def test_history_only_expert_action_is_bound_to_the_oracle_state():
+    setup = build_env("sim", EnvOptions(episodes=1, seed=0))
+    env = setup.factory()
+    env.reset(setup.tasks[0])
+    oracle = env.oracle()
+    first = oracle.history_expert_action
+    assert first == env.simulation.history_expert().text
+    env.step(first)
+    assert oracle.history_expert_action == first  # computed on demand, from the state it was taken in
+    assert env.oracle().history_expert_action == env.simulation.history_expert().text
+
+
 def test_history_only_expert_needs_an_oracle_that_has_it():
     from eval_fakes import FakeEnv, fake_tasks
 
