@@ -2,15 +2,21 @@
 
 Both runs use the same generated training episodes, the same prompt (task + full history), the same
 model, steps and seed: the pipeline config's Direct Stage 2 recipe (``configs/demo.yaml`` by default:
-its model size, data settings, and Stage-2 freeze, prompt and training settings). Only the pixels
+its model size, data settings, and Stage-2 freeze, prompt and training settings), or with
+``--recipe staged`` its Stage 1 then Stage 2 (the blind run's Stage 1 sees blank frames too). Only the pixels
 differ: the blind run sees one blank frame of the same size at every step (in training and in
-evaluation). Each is then evaluated closed-loop on the same held-out test-split tasks. If history
+evaluation). Each is then evaluated closed-loop on the same 300 held-out test-split tasks (about 20 s
+a model; 80 episodes, the demo's, leave a ratio too noisy to judge: 0.56 on 80 and 0.73 on 300 for
+the same pair of models). If history
 alone decided the next action, the two would succeed equally often; the issue's target is
 ``SR(blank) <= 0.5 * SR(real)``. The last line prints the ratio.
 
-    python benchmarks/vision_necessity.py [--config configs/demo.yaml] [--eval-episodes 60] [KEY=VALUE ...]
+    python benchmarks/vision_necessity.py [--config configs/demo.yaml] [--recipe direct|staged]
+        [--eval-episodes 300] [--arms real,blank] [--out DIR] [KEY=VALUE ...]
 
 KEY=VALUE pairs override the pipeline config, e.g. ``stage2.overrides.train.max_steps=600``.
+``--arms real`` (or ``blank``) trains one run only, so the two can run side by side on two cores in
+separate processes (the data is generated from the same seeds, so both see the same episodes).
 """
 
 from __future__ import annotations
@@ -31,10 +37,19 @@ REPO = Path(__file__).resolve().parents[1]
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", default=str(REPO / "configs" / "demo.yaml"), help="pipeline config of the recipe")
-    parser.add_argument("--eval-episodes", type=int, default=None, help="held-out closed-loop episodes (default: the config's)")
+    parser.add_argument("--eval-episodes", type=int, default=300, help="held-out closed-loop episodes (default: 300)")
     parser.add_argument("--out", default=None, help="keep the runs here (default: a temporary directory)")
+    parser.add_argument("--recipe", choices=["direct", "staged"], default="direct",
+                        help="direct: the config's Direct Stage 2 from the base; staged: its Stage 1 then Stage 2")
     parser.add_argument("overrides", nargs="*", help="KEY=VALUE overrides of the pipeline config")
+    parser.add_argument("--arms", default="real,blank",
+                        help="which runs to train and evaluate, comma-separated (default: real,blank)")
     args = parser.parse_args()
+    arms = [a.strip() for a in args.arms.split(",") if a.strip()]
+    if not arms or any(a not in ("real", "blank") for a in arms):
+        parser.error(f"--arms takes real and/or blank, got {args.arms!r}")
+    if args.eval_episodes < 1:
+        parser.error(f"--eval-episodes must be >= 1, got {args.eval_episodes}")
 
     import torch
     from PIL import Image
@@ -55,8 +70,9 @@ def main() -> None:
     cfg = load_pipeline_config(args.config, [*args.overrides, f"output_dir={root / 'pipeline'}"])
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    recipe = resolve_stage_configs(cfg, source=args.config)["direct_stage2"]
-    eval_episodes = args.eval_episodes or cfg.eval.episodes
+    stages = resolve_stage_configs(cfg, source=args.config)
+    chain = [stages["direct_stage2"]] if args.recipe == "direct" else [stages["stage1"], stages["stage2"]]
+    eval_episodes = args.eval_episodes
     t0 = time.perf_counter()
     d = cfg.data
     generate_dataset(root / "data", episodes=d.train_episodes, seed=d.train_seed, image_size=d.image_size,
@@ -71,9 +87,11 @@ def main() -> None:
         s.images = [str(blank)] * len(s.images)
     write_steps(steps, root / "blank.jsonl")
     base = save_tiny_model(root / "base", size=cfg.model.size, seed=cfg.model.seed)
-    t = recipe.train
-    print(f"recipe: {args.config} Direct Stage 2 ({cfg.model.size}, {t.max_steps} steps x {t.batch_size}, "
-          f"lr {t.learning_rate}, vision encoder {'frozen' if recipe.freeze.vision_encoder else 'trained'}); "
+    described = " then ".join(
+        f"{c.stage} ({c.train.max_steps} steps x {c.train.batch_size}, lr {c.train.learning_rate}, "
+        f"vision encoder {'frozen' if c.freeze.vision_encoder else 'trained'})" for c in chain)
+    label = "Direct Stage 2" if args.recipe == "direct" else "Stage 1 -> Stage 2"
+    print(f"recipe: {args.config} {label}, {cfg.model.size}: {described}; "
           f"data: {d.train_episodes} episodes, {len(steps)} steps ({time.perf_counter() - t0:.0f}s)", flush=True)
 
     generate_dataset(root / "test", episodes=eval_episodes, seed=cfg.eval.seed, split="test", image_size=d.image_size,
@@ -81,13 +99,17 @@ def main() -> None:
                      progress=False)
     setup = build_env("sim", EnvOptions(tasks_file=str(root / "test" / "tasks.jsonl")))
     rows = {}
-    for name in ("real", "blank"):
+    for name in arms:
         t = time.perf_counter()
-        run = recipe.model_copy(deep=True)
-        run.model.name_or_path, run.output_dir = str(base), str(root / name)
-        run.data.train_file, run.data.format, run.data.eval_fraction = str(root / (name + ".jsonl")), "steps", 0.0
-        run.train.save_steps = max(run.train.max_steps, 1) + 1
-        report = run_sft(run, progress=False).report
+        start = str(base)
+        for i, stage in enumerate(chain):
+            run = stage.model_copy(deep=True)
+            out = root / name if i == len(chain) - 1 else root / f"{name}_{stage.stage}"
+            run.model.name_or_path, run.output_dir = start, str(out)
+            run.data.train_file, run.data.format, run.data.eval_fraction = str(root / (name + ".jsonl")), "steps", 0.0
+            run.train.save_steps = max(run.train.max_steps, 1) + 1
+            report = run_sft(run, progress=False).report
+            start = str(out)
         train_s = time.perf_counter() - t
         policy = build_policy(f"hf:{root / name}", PolicyOptions(seed=cfg.eval.seed, blank_images=name == "blank"))
         episodes = run_episodes(policy, setup.factory, setup.tasks, progress=False, batch_size=cfg.eval.batch_size,
@@ -99,10 +121,11 @@ def main() -> None:
               f"[{100 * sr['ci95'][0]:.1f}, {100 * sr['ci95'][1]:.1f}] on {sr['n']} episodes, "
               f"VAR {100 * var['value']:.1f}%  (trained {secs:.0f}s)", flush=True)
         (root / f"{name}_results.json").write_text(json.dumps(res["metrics"], indent=1))
-    real, blind = rows["real"][0]["value"], rows["blank"][0]["value"]
-    ratio = blind / real if real > 0 else float("inf")
     print(f"runs in {root}; total {time.perf_counter() - t0:.0f}s")
-    print(f"SR_real={real:.3f} SR_blank={blind:.3f} ratio_blank_over_real={ratio:.3f}")
+    if len(rows) == 2:
+        real, blind = rows["real"][0]["value"], rows["blank"][0]["value"]
+        ratio = blind / real if real > 0 else float("inf")
+        print(f"SR_real={real:.3f} SR_blank={blind:.3f} ratio_blank_over_real={ratio:.3f}")
 
 
 if __name__ == "__main__":

@@ -21,7 +21,7 @@ from PIL import Image, ImageDraw, ImageFont
 
 from svll.sim.views import ItemView, ReceptacleView, View
 
-__all__ = ["RECEPTACLE_COLOURS", "encode_png", "frame_size", "load_font", "render_view", "render_views"]
+__all__ = ["MIN_COLOUR_DISTANCE", "RECEPTACLE_COLOURS", "colour_distance", "encode_png", "frame_size", "load_font", "render_view", "render_views"]
 
 Box = tuple[float, float, float, float]
 Colour = tuple[int, int, int]
@@ -33,28 +33,43 @@ ROOM_WALL, ROOM_FLOOR = (176, 196, 212), (112, 128, 144)
 CLOSE_WALL, CLOSE_FLOOR = (226, 214, 190), (170, 146, 112)
 
 RECEPTACLE_COLOURS: dict[str, Colour] = {
-    "CounterTop": (150, 150, 150),
-    "DiningTable": (139, 90, 43),
-    "CoffeeTable": (93, 64, 55),
-    "SideTable": (214, 172, 106),
-    "Desk": (70, 110, 160),
-    "Dresser": (126, 87, 194),
-    "TVStand": (48, 48, 48),
-    "Shelf": (102, 187, 106),
-    "Sofa": (198, 40, 40),
-    "ArmChair": (240, 120, 170),
-    "Bed": (129, 212, 250),
-    "GarbageCan": (85, 107, 47),
-    "SinkBasin": (236, 239, 241),
-    "StoveBurner": (66, 66, 66),
-    "Fridge": (245, 245, 245),
-    "Microwave": (176, 190, 197),
-    "Cabinet": (230, 126, 34),
-    "Drawer": (222, 184, 135),
-    "Safe": (69, 90, 100),
-    "Box": (200, 161, 101),
+    "CounterTop": (204, 102, 204),
+    "DiningTable": (136, 85, 34),
+    "CoffeeTable": (102, 34, 119),
+    "SideTable": (255, 136, 51),
+    "Desk": (17, 102, 187),
+    "Dresser": (119, 51, 221),
+    "TVStand": (17, 102, 85),
+    "Shelf": (85, 204, 102),
+    "Sofa": (221, 34, 34),
+    "ArmChair": (238, 34, 153),
+    "Bed": (85, 221, 255),
+    "GarbageCan": (68, 153, 17),
+    "SinkBasin": (102, 136, 255),
+    "StoveBurner": (0, 0, 136),
+    "Fridge": (153, 255, 51),
+    "Microwave": (17, 187, 187),
+    "Cabinet": (170, 170, 0),
+    "Drawer": (51, 255, 17),
+    "Safe": (17, 17, 238),
+    "Box": (204, 0, 255),
 }
-"""Each receptacle type's main colour (all distinct)."""
+"""Each receptacle type's main colour, chosen for a small model rather than for realism: every pair,
+and every colour against the walls, floors, dark interior, outline and lit parts, is at least
+:data:`MIN_COLOUR_DISTANCE` apart (:func:`colour_distance`). A naturalistic palette had pairs a tiny
+model cannot tell apart (white Fridge and SinkBasin 20 apart; a grey-blue Microwave 26 from the room
+wall); with this one, the same Direct Stage 2 recipe went from 10.0% to 14.0% success on 300
+held-out tasks (README, "Vision necessity")."""
+
+MIN_COLOUR_DISTANCE = 160.0
+"""The least :func:`colour_distance` between two receptacle colours or one and a background."""
+
+
+def colour_distance(a: Colour, b: Colour) -> float:
+    """The "redmean" weighted RGB distance, a cheap stand-in for perceived difference (0 to ~765)."""
+    r = (a[0] + b[0]) / 2
+    dr, dg, db = a[0] - b[0], a[1] - b[1], a[2] - b[2]
+    return ((2 + r / 256) * dr * dr + 4 * dg * dg + (2 + (255 - r) / 256) * db * db) ** 0.5
 
 
 class _Pen:
