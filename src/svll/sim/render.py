@@ -58,8 +58,9 @@ RECEPTACLE_COLOURS: dict[str, Colour] = {
 and every colour against the walls, floors, dark interior, outline and lit parts, is at least
 :data:`MIN_COLOUR_DISTANCE` apart (:func:`colour_distance`). A naturalistic palette had pairs a tiny
 model cannot tell apart (white Fridge and SinkBasin 20 apart; a grey-blue Microwave 26 from the room
-wall); with this one, the same Direct Stage 2 recipe went from 10.0% to 14.0% success on 300
-held-out tasks (README, "Vision necessity")."""
+wall). With this one the same Direct Stage 2 run (4,000 steps, model seed 0) went from 10.0% to
+14.0% success on 300 held-out tasks; runs that differ only in the model seed spread about as widely
+(README, "Vision necessity")."""
 
 MIN_COLOUR_DISTANCE = 160.0
 """The least :func:`colour_distance` between two receptacle colours or one and a background."""
