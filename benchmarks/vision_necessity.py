@@ -5,7 +5,7 @@ model, steps and seed: the pipeline config's Direct Stage 2 recipe (``configs/de
 its model size, data settings, and Stage-2 freeze, prompt and training settings), or with
 ``--recipe staged`` its Stage 1 then Stage 2 (the blind run's Stage 1 sees blank frames too). Only the pixels
 differ: the blind run sees one blank frame of the same size at every step (in training and in
-evaluation). Each is then evaluated closed-loop on the same 300 held-out test-split tasks (about 20 s
+evaluation). Each is then evaluated closed-loop on the same 300 held-out test-split tasks (20–30 s
 a model; 80 episodes, the demo's, leave a ratio too noisy to judge: 0.56 on 80 and 0.73 on 300 for
 the same pair of models). If history
 alone decided the next action, the two would succeed equally often; the issue's target is
@@ -72,7 +72,6 @@ def main() -> None:
         torch.set_num_threads(cfg.threads)
     stages = resolve_stage_configs(cfg, source=args.config)
     chain = [stages["direct_stage2"]] if args.recipe == "direct" else [stages["stage1"], stages["stage2"]]
-    eval_episodes = args.eval_episodes
     t0 = time.perf_counter()
     d = cfg.data
     generate_dataset(root / "data", episodes=d.train_episodes, seed=d.train_seed, image_size=d.image_size,
@@ -94,7 +93,7 @@ def main() -> None:
     print(f"recipe: {args.config} {label}, {cfg.model.size}: {described}; "
           f"data: {d.train_episodes} episodes, {len(steps)} steps ({time.perf_counter() - t0:.0f}s)", flush=True)
 
-    generate_dataset(root / "test", episodes=eval_episodes, seed=cfg.eval.seed, split="test", image_size=d.image_size,
+    generate_dataset(root / "test", episodes=args.eval_episodes, seed=cfg.eval.seed, split="test", image_size=d.image_size,
                      labels=d.labels, categories=d.categories, perturb_rate=d.perturb_rate, tasks_only=True,
                      progress=False)
     setup = build_env("sim", EnvOptions(tasks_file=str(root / "test" / "tasks.jsonl")))

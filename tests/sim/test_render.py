@@ -10,7 +10,14 @@ from PIL import Image, ImageChops
 from svll.sim import render
 from svll.sim.catalogue import FIXTURES, OBJECTS, RECEPTACLES
 from svll.sim.episode import make_instance
-from svll.sim.render import MIN_COLOUR_DISTANCE, RECEPTACLE_COLOURS, colour_distance, encode_png, render_view
+from svll.sim.render import (
+    BACKGROUNDS,
+    MIN_COLOUR_DISTANCE,
+    RECEPTACLE_COLOURS,
+    colour_distance,
+    encode_png,
+    render_view,
+)
 from svll.sim.views import ItemView, ReceptacleView, View, current_views
 
 
@@ -44,12 +51,12 @@ def test_same_view_same_bytes() -> None:
 
 def test_receptacle_colours_are_far_apart_and_off_the_backgrounds() -> None:
     assert set(RECEPTACLE_COLOURS) == set(RECEPTACLES)
-    backgrounds = [render.ROOM_WALL, render.ROOM_FLOOR, render.CLOSE_WALL, render.CLOSE_FLOOR, render.INTERIOR,
-                   render.OUTLINE, render.LIGHT, (255, 255, 255)]
+    assert {render.ROOM_WALL, render.ROOM_FLOOR, render.CLOSE_WALL, render.CLOSE_FLOOR, render.INTERIOR,
+            render.OUTLINE, render.LIGHT, (255, 255, 255)} <= set(BACKGROUNDS)
     for a, b in itertools.combinations(RECEPTACLE_COLOURS, 2):
         assert colour_distance(RECEPTACLE_COLOURS[a], RECEPTACLE_COLOURS[b]) >= MIN_COLOUR_DISTANCE, (a, b)
     for name, c in RECEPTACLE_COLOURS.items():
-        for bg in backgrounds:
+        for bg in BACKGROUNDS:
             assert colour_distance(c, bg) >= MIN_COLOUR_DISTANCE, (name, bg)
     assert colour_distance((245, 245, 245), (236, 239, 241)) < 21  # the old white Fridge and SinkBasin
     assert colour_distance((0, 0, 0), (255, 255, 255)) == pytest.approx(764.8, abs=0.1)

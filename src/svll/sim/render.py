@@ -21,7 +21,7 @@ from PIL import Image, ImageDraw, ImageFont
 
 from svll.sim.views import ItemView, ReceptacleView, View
 
-__all__ = ["MIN_COLOUR_DISTANCE", "RECEPTACLE_COLOURS", "colour_distance", "encode_png", "frame_size", "load_font", "render_view", "render_views"]
+__all__ = ["BACKGROUNDS", "MIN_COLOUR_DISTANCE", "RECEPTACLE_COLOURS", "colour_distance", "encode_png", "frame_size", "load_font", "render_view", "render_views"]
 
 Box = tuple[float, float, float, float]
 Colour = tuple[int, int, int]
@@ -31,6 +31,10 @@ INTERIOR: Colour = (28, 28, 34)
 LIGHT: Colour = (255, 235, 59)
 ROOM_WALL, ROOM_FLOOR = (176, 196, 212), (112, 128, 144)
 CLOSE_WALL, CLOSE_FLOOR = (226, 214, 190), (170, 146, 112)
+WHITE: Colour = (255, 255, 255)
+BACKGROUNDS: tuple[Colour, ...] = (ROOM_WALL, ROOM_FLOOR, CLOSE_WALL, CLOSE_FLOOR, INTERIOR, OUTLINE, LIGHT, WHITE)
+"""What a receptacle's colour must stand out from: walls, floors, the dark interior, outlines, lit
+parts and the white of the held-object box."""
 
 RECEPTACLE_COLOURS: dict[str, Colour] = {
     "CounterTop": (204, 102, 204),
@@ -55,7 +59,7 @@ RECEPTACLE_COLOURS: dict[str, Colour] = {
     "Box": (204, 0, 255),
 }
 """Each receptacle type's main colour, chosen for a small model rather than for realism: every pair,
-and every colour against the walls, floors, dark interior, outline and lit parts, is at least
+and every colour against each of :data:`BACKGROUNDS`, is at least
 :data:`MIN_COLOUR_DISTANCE` apart (:func:`colour_distance`). A naturalistic palette had pairs a tiny
 model cannot tell apart (white Fridge and SinkBasin 20 apart; a grey-blue Microwave 26 from the room
 wall). With this one the same Direct Stage 2 run (4,000 steps, model seed 0) went from 10.0% to
@@ -63,7 +67,7 @@ wall). With this one the same Direct Stage 2 run (4,000 steps, model seed 0) wen
 (README, "Vision necessity")."""
 
 MIN_COLOUR_DISTANCE = 160.0
-"""The least :func:`colour_distance` between two receptacle colours or one and a background."""
+"""The least :func:`colour_distance` between two receptacle colours or one and a :data:`BACKGROUNDS` colour."""
 
 
 def colour_distance(a: Colour, b: Colour) -> float:
@@ -455,7 +459,7 @@ def render_view(view: View, size: int | tuple[int, int] = 112, *, labels: bool =
     if view.held is not None:
         side = 0.18 if room else 0.25
         corner = (0.98 - side * h / w, 0.01, 0.98, 0.01 + side)
-        pen.rect(corner, (255, 255, 255), OUTLINE)
+        pen.rect(corner, WHITE, OUTLINE)
         _icon(pen, ItemView(view.held), _sub(corner, 0.12, 0.12, 0.88, 0.88))
     if labels:
         for rv, box in placed:
