@@ -7,9 +7,10 @@ its model size, data settings, and Stage-2 freeze, prompt and training settings)
 differ: the blind run sees one blank frame of the same size at every step (in training and in
 evaluation). Each is then evaluated closed-loop on the same 300 held-out test-split tasks (20–30 s
 a model; 80 episodes, the demo's, leave a ratio too noisy to judge: 0.56 on 80 and 0.73 on 300 for
-the same pair of models). If history
-alone decided the next action, the two would succeed equally often; the issue's target is
-``SR(blank) <= 0.5 * SR(real)``. The last line prints the ratio.
+the same pair of models). The policies' history lists every action tried so far, rejected
+ones too (the pipeline config's ``eval.history_actions``; ``eval.history_actions=executed`` lists
+only the executed ones). If history alone decided the next action, the two would succeed equally often; the issue's
+target is ``SR(blank) <= 0.5 * SR(real)``. The last line prints the ratio.
 
     python benchmarks/vision_necessity.py [--config configs/demo.yaml] [--recipe direct|staged]
         [--eval-episodes 300] [--arms real,blank] [--out DIR] [KEY=VALUE ...]
@@ -112,7 +113,8 @@ def main() -> None:
         train_s = time.perf_counter() - t
         policy = build_policy(f"hf:{root / name}", PolicyOptions(seed=cfg.eval.seed, blank_images=name == "blank"))
         episodes = run_episodes(policy, setup.factory, setup.tasks, progress=False, batch_size=cfg.eval.batch_size,
-                                step_limits={**DEFAULT_STEP_LIMITS, **cfg.eval.step_limits}, loop_k=cfg.eval.loop_k)
+                                step_limits={**DEFAULT_STEP_LIMITS, **cfg.eval.step_limits}, loop_k=cfg.eval.loop_k,
+                                history_actions=cfg.eval.history_actions)
         res = build_results(episodes, policy=f"hf:{root / name}", env="sim", seed=cfg.eval.seed, label=name)
         rows[name] = (res["metrics"]["SR"], res["metrics"]["VAR"], report["losses"][-1]["loss"], train_s)
         sr, var, loss, secs = rows[name]

@@ -209,6 +209,10 @@ class PipelineEval(Section):
     )
     loop_k: int = Field(4, ge=1, description="Loop window: K actions, K+1 states.")
     stop_on_loop: bool = Field(False, description="End an episode at a detected loop.")
+    history_actions: Literal["attempted", "executed"] = Field(
+        "attempted", description="What a policy's history lists: every parsed action, rejected ones too, or only "
+        "the executed ones (the paper's h_t; a greedy policy then stalls on a rejected action)."
+    )
     device: str | None = Field(None, description="Device of the model policies (null: cuda when available, else cpu).")
 
     @field_validator("rows")
@@ -541,7 +545,7 @@ class Pipeline:
         ]
         e = cfg.eval.model_dump(mode="json")
         eval_common = {k: e[k] for k in ("seed", "batch_size", "temperature", "free_decoding", "step_limits",
-                                          "loop_k", "stop_on_loop", "device")}
+                                          "loop_k", "stop_on_loop", "history_actions", "device")}
         for key in self.rows:
             row = ROWS[key]
             deps = ("eval_tasks",) + ((row.model,) if row.model else ())
@@ -751,11 +755,12 @@ class Pipeline:
         limits = {**DEFAULT_STEP_LIMITS, **e.step_limits}
         t0 = time.perf_counter()
         episodes = run_episodes(policy, setup.factory, setup.tasks, step_limits=limits, loop_k=e.loop_k,
-                                stop_on_loop=e.stop_on_loop, batch_size=e.batch_size, progress=self.progress)
+                                stop_on_loop=e.stop_on_loop, batch_size=e.batch_size, progress=self.progress,
+                                history_actions=e.history_actions)
         seconds = time.perf_counter() - t0
         config = {
             "step_limits": limits, "loop_k": e.loop_k, "stop_on_loop": e.stop_on_loop, "batch_size": e.batch_size,
-            "tasks": str(self.layout.test_tasks), "temperature": e.temperature,
+            "history_actions": e.history_actions, "tasks": str(self.layout.test_tasks), "temperature": e.temperature,
             "history": getattr(policy, "history", None), "max_history": getattr(policy, "max_history", None),
             "constrained_decoding": not e.free_decoding, "blank_images": row.blank_images,
             "seconds": round(seconds, 3), "pipeline_row": key,

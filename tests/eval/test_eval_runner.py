@@ -49,6 +49,35 @@ def test_random_is_far_below_the_expert_and_seeded():
     assert [e.actions for e in other] != [e.actions for e in eps]
 
 
+class _HistoryRecorder(ScriptedPolicy):
+    """A scripted policy that also keeps the history it was given at each step."""
+
+    def __init__(self, scripts):
+        super().__init__(scripts)
+        self.seen: list[list[str]] = []
+
+    def act(self, inputs):
+        self.seen.extend(list(inp.history) for inp in inputs)
+        return super().act(inputs)
+
+
+def test_history_lists_the_executed_actions_unless_asked_for_every_attempt():
+    task = make_task("pick", "Mug", task_id="h")
+    # Pick before arriving is rejected; so is an unparseable output.
+    script = ["Pick(Mug)", "Navigate(CounterTop)", "gibberish", "Pick(Mug)", "TaskCompleted()"]
+    executed = _HistoryRecorder({"h": script})
+    [ep] = run_episodes(executed, FakeEnv, [task], progress=False)
+    assert ep.executable == [False, True, False, True, True] and ep.success
+    assert executed.seen == [[], [], ["Navigate(CounterTop)"], ["Navigate(CounterTop)"],
+                             ["Navigate(CounterTop)", "Pick(Mug)"]]
+    attempted = _HistoryRecorder({"h": script})
+    [again] = run_episodes(attempted, FakeEnv, [task], progress=False, history_actions="attempted")
+    assert again.actions == ep.actions and again.executable == ep.executable
+    assert attempted.seen[-1] == ["Pick(Mug)", "Navigate(CounterTop)", "Pick(Mug)"]  # unparseable: never listed
+    with pytest.raises(SvllError, match="history_actions must be one of executed, attempted"):
+        run_episodes(executed, FakeEnv, [task], progress=False, history_actions="all")
+
+
 def test_unparseable_output_is_not_executable_and_the_episode_goes_on():
     task = make_task("pick", "Mug", task_id="u")
     script = ["I would like to fly", "", "Navigate(CounterTop)", "pickup mug", "TaskCompleted()"]

@@ -68,11 +68,29 @@ def test_history_only_expert_action_is_bound_to_the_oracle_state():
     env = setup.factory()
     env.reset(setup.tasks[0])
     oracle = env.oracle()
-    first = oracle.history_expert_action
+    first = oracle.history_expert_action([])
     assert first == env.simulation.history_expert().text
     env.step(first)
-    assert oracle.history_expert_action == first  # computed on demand, from the state it was taken in
-    assert env.oracle().history_expert_action == env.simulation.history_expert().text
+    assert oracle.history_expert_action([]) == first  # computed on demand, from the state it was taken in
+    assert env.oracle().history_expert_action([first]) == env.simulation.history_expert().text
+
+
+def test_history_only_expert_plays_the_history_it_is_given():
+    """It takes the runner's history, so with ``history_actions="executed"`` it forgets its rejected
+    guesses as a policy would, and repeats one (a stall) where the attempted history lets it move on."""
+    setup = build_env("sim", EnvOptions(episodes=40, seed=0))
+    policy = build_policy("expert:history")
+    att = run_episodes(policy, setup.factory, setup.tasks, progress=False, batch_size=8)
+    exe = run_episodes(policy, setup.factory, setup.tasks, progress=False, batch_size=8, history_actions="executed")
+    for a, e in zip(att, exe):
+        first_rejected = next((i for i, ok in enumerate(a.executable) if not ok), None)
+        if first_rejected is None:
+            assert e.actions == a.actions  # no rejected action: the two histories agree
+        else:
+            assert e.actions[: first_rejected + 1] == a.actions[: first_rejected + 1]
+            if first_rejected + 1 < len(e.actions):
+                assert e.actions[first_rejected + 1] == e.actions[first_rejected]  # same input, same guess
+    assert any(not all(a.executable) for a in att)
 
 
 def test_history_only_expert_needs_an_oracle_that_has_it():

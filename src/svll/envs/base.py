@@ -13,7 +13,7 @@ same code. This module imports neither torch nor transformers.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -100,11 +100,11 @@ class Oracle:
             is ready (open if openable).
         expert_action: the canonical action the expert takes from this state.
         state_key: a hash of the current world state (as in :class:`StepInfo`).
-        history_expert: computes the expert's action when it has exactly a trained policy's
-            inputs (the current frames and the action list: no earlier frame, no word of which
-            actions were rejected) for this state, on demand (only the policy that plays it pays
-            for it); ``None`` where the environment cannot tell (only the simulator can). See
-            :attr:`history_expert_action`.
+        history_expert: ``history_expert(history) -> action``: the expert's action when it has
+            exactly a trained policy's inputs (this state's frames and the policy's action history,
+            canonical texts: no earlier frame, no word of which actions were rejected), computed on
+            demand (only the policy that plays it pays for it); ``None`` where the environment
+            cannot tell (only the simulator can). See :meth:`history_expert_action`.
     """
 
     goal_satisfied: bool
@@ -115,12 +115,13 @@ class Oracle:
     place_ready: bool
     expert_action: str
     state_key: str
-    history_expert: Callable[[], str] | None = field(default=None, repr=False, compare=False)
+    history_expert: Callable[[Sequence[str]], str] | None = field(default=None, repr=False, compare=False)
 
-    @property
-    def history_expert_action(self) -> str | None:
-        """The history-only expert's canonical action from this state, or ``None`` (see ``history_expert``)."""
-        return self.history_expert() if self.history_expert is not None else None
+    def history_expert_action(self, history: Sequence[str]) -> str | None:
+        """The history-only expert's canonical action from this state given the policy's ``history``
+        (the runner's, so it lists exactly what a trained policy's prompt would), or ``None`` (see
+        ``history_expert``)."""
+        return self.history_expert(history) if self.history_expert is not None else None
 
 
 @runtime_checkable

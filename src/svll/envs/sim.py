@@ -233,7 +233,6 @@ class SimEnv:
             elif atom.kind == "on":
                 ready = obj == place or (obj in FIXTURES and scene.fixtures.get(obj) == place)
         views = sim.views()
-        history = tuple(sim.history)
         elsewhere = None
         if obj is not None:
             for view in views:
@@ -255,6 +254,6 @@ class SimEnv:
             place_ready=bool(place_ready),
             expert_action=sim.expert().action.text,
             state_key=state.key(),
-            # Bound to this state's frames and history; computed only if a policy asks.
-            history_expert=lambda: history_plan(views, place, task, history).text,
+            # Bound to this state's frames; the history is the policy's (the runner's); computed only if asked.
+            history_expert=lambda h: history_plan(views, place, task, [Action.from_text(a) for a in h]).text,
         )

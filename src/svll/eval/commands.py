@@ -60,6 +60,9 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
                    help="override a category's step limit (search 22, manipulation 24, transport 30, composite 36)")
     p.add_argument("--loop-k", type=int, default=4, help="loop window: K actions, K+1 states")
     p.add_argument("--stop-on-loop", action="store_true", help="end an episode when a loop is detected")
+    p.add_argument("--history-actions", choices=["attempted", "executed"], default="attempted",
+                   help="what the policy's history lists: every parsed action, rejected ones too (default), or "
+                        "only the executed ones (the paper's h_t; a greedy policy then stalls on a rejected action)")
     p.add_argument("--temperature", type=float, default=0.0, help="0: greedy; above 0: sampling")
     p.add_argument("--history", choices=["blocked", "full"], default=None,
                    help="prompt history channel (default: the checkpoint's saved config, else full)")
@@ -124,10 +127,12 @@ def run_eval(args: argparse.Namespace) -> int:
     limits = {**DEFAULT_STEP_LIMITS, **dict(args.step_limit)}
     start = time.perf_counter()
     episodes = run_episodes(policy, setup.factory, setup.tasks, step_limits=limits, loop_k=args.loop_k,
-                            stop_on_loop=args.stop_on_loop, batch_size=args.batch_size, progress=not args.no_progress)
+                            stop_on_loop=args.stop_on_loop, batch_size=args.batch_size, progress=not args.no_progress,
+                            history_actions=args.history_actions)
     seconds = time.perf_counter() - start
     config = {
         "step_limits": limits, "loop_k": args.loop_k, "stop_on_loop": args.stop_on_loop, "batch_size": args.batch_size,
+        "history_actions": args.history_actions,
         "tasks": args.tasks, "categories": args.categories, "image_size": args.image_size,
         "perturb_rate": args.perturb_rate, "labels": args.labels,
         "temperature": args.temperature, "history": getattr(policy, "history", args.history),

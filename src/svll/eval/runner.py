@@ -7,6 +7,13 @@ about the state, parses the policy's text leniently (unparseable output is passe
 executable, the world unchanged, the episode goes on), classifies the violation, steps the
 environment and records the action, whether it was executed, the violation and the new state key.
 
+The policy's history ``h_t`` lists, by default (``history_actions="attempted"``), every parsed action
+so far, rejected ones too: svll's prompts carry no feedback, and a changing history lets a policy
+move on from a rejected action. ``history_actions="executed"`` lists only the executed actions, the
+paper's wording for ``h_t`` and the convention of Embodied-Reasoner's data (an action answered by
+``<|feedback|>`` is not in the history) and of every training history; a rejected action then leaves
+the policy's input unchanged, so a greedy policy that chose it once chooses it again and stalls.
+
 An episode ends when the policy says ``TaskCompleted()``, at its category's step limit, or, with
 ``stop_on_loop``, when the loop detector fires. Its expert length ``l_i`` is the task's
 ``expert_length`` when known, else the action count of the oracle's expert from the same start state;
@@ -29,12 +36,15 @@ from svll.eval.metrics import DEFAULT_LOOP_K, er_key_action_success, key_actions
 from svll.eval.policies.base import Policy, PolicyInput
 from svll.eval.violations import classify_violation
 
-__all__ = ["DEFAULT_STEP_LIMITS", "StepHook", "expert_episode", "run_episodes"]
+__all__ = ["DEFAULT_STEP_LIMITS", "HISTORY_ACTIONS", "StepHook", "expert_episode", "run_episodes"]
 
 DEFAULT_STEP_LIMITS: dict[str, int] = {"search": 22, "manipulation": 24, "transport": 30, "composite": 36}
 """Actions allowed per episode by task category (DESIGN §7)."""
 
 _TERMINATE = "TaskCompleted()"
+
+HISTORY_ACTIONS: tuple[str, ...] = ("executed", "attempted")
+"""What the policy's history lists: every parsed action (default) or only the executed ones."""
 
 StepHook = Callable[[PolicyInput, Oracle, str], str]
 """``hook(policy_input, oracle, policy_text) -> text_to_apply`` (see :func:`run_episodes`)."""
@@ -80,9 +90,10 @@ class _Live:
     oracle: Oracle
     history: list[str] = field(default_factory=list)
     done: bool = False
+    history_actions: str = "attempted"
 
 
-def _start(env: Env, task: EnvTask, index: int, limits: Mapping[str, int]) -> _Live:
+def _start(env: Env, task: EnvTask, index: int, limits: Mapping[str, int], history_actions: str) -> _Live:
     limit = step_limit(task.category, limits)
     expert_length = task.expert_length
     key_actions = task.spec.get("key_actions")
@@ -98,7 +109,7 @@ def _start(env: Env, task: EnvTask, index: int, limits: Mapping[str, int]) -> _L
         task_id=task.task_id, task=task.instruction, category=task.category, seed=task.seed,
         expert_steps=int(expert_length), key_actions=[str(a) for a in key_actions], state_keys=[oracle.state_key],
     )
-    return _Live(env, task, index, limit, result, observation, oracle)
+    return _Live(env, task, index, limit, result, observation, oracle, history_actions=history_actions)
 
 
 def _advance(live: _Live, text: str, loop_k: int, stop_on_loop: bool) -> None:
@@ -113,7 +124,7 @@ def _advance(live: _Live, text: str, loop_k: int, stop_on_loop: bool) -> None:
     ep.executable.append(bool(info.executable) and action is not None)
     ep.violations.append(violation)
     ep.state_keys.append(info.state_key)
-    if action is not None:
+    if action is not None and (live.history_actions == "attempted" or ep.executable[-1]):
         live.history.append(action)
     if not ep.loop and len(ep.state_keys) > loop_k and window_is_loop(ep.state_keys[-(loop_k + 1) :]):
         ep.loop, ep.loop_step = True, ep.steps
@@ -142,6 +153,7 @@ def run_episodes(
     batch_size: int = 16,
     progress: bool = True,
     step_hook: StepHook | None = None,
+    history_actions: str = "attempted",
 ) -> list[EpisodeResult]:
     """Run one episode per task, ``batch_size`` at a time, and return them in task order.
 
@@ -158,6 +170,8 @@ def run_episodes(
             the policy's text, before the action is applied; it returns the text to apply instead
             (e.g. the expert's action, to continue DAgger-style) or the policy's own. Preference
             building records its pairs here.
+        history_actions: ``attempted`` (default): the policy's history lists every parsed action,
+            rejected ones too; ``executed``: only the actions that were executed.
 
     Returns:
         One :class:`EpisodeResult` per task, in the order of ``tasks``.
@@ -166,6 +180,8 @@ def run_episodes(
         raise SvllError(f"batch_size must be >= 1, got {batch_size}")
     if loop_k < 1:
         raise SvllError(f"loop_k must be >= 1, got {loop_k}")
+    if history_actions not in HISTORY_ACTIONS:
+        raise SvllError(f"history_actions must be one of {', '.join(HISTORY_ACTIONS)}, got {history_actions!r}")
     limits = dict(DEFAULT_STEP_LIMITS if step_limits is None else step_limits)
     results: list[EpisodeResult | None] = [None] * len(tasks)
     free_envs = [env_factory() for _ in range(min(batch_size, len(tasks)))]
@@ -177,7 +193,7 @@ def run_episodes(
         while pending or live:
             while pending and free_envs:
                 i = pending.pop()
-                live.append(_start(free_envs.pop(), tasks[i], i, limits))
+                live.append(_start(free_envs.pop(), tasks[i], i, limits, history_actions))
             inputs = [
                 PolicyInput(
                     images=list(lv.observation.images), task=lv.task.instruction, history=list(lv.history),

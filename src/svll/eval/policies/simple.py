@@ -45,7 +45,7 @@ class ExpertPolicy:
             if self.memory == "full":
                 out.append(inp.oracle.expert_action)
                 continue
-            action = inp.oracle.history_expert_action
+            action = inp.oracle.history_expert_action(inp.history)
             if action is None:
                 raise SvllError(
                     f"policy {self.name!r}: this environment's oracle has no history-only expert "
