@@ -1,11 +1,11 @@
 """What do a model's image features carry? A linear probe of which receptacles a room view shows.
 
-The simulator's room views (the entrance frame and the three ``Observe()`` frames) each show 2–4
+The simulator's room views (the entrance frame and the three ``Observe()`` frames) each show up to 4
 receptacles. For every checkpoint given, the frames go through the model's own image processor and
 vision tower (encoder + merger: the tokens the language model reads), the tokens of a frame are
 concatenated, and one logistic regression per receptacle type is fitted on frames of train-split
 tasks and scored on frames of val-split tasks. It prints, per checkpoint, the share of (frame, type)
-bits right, the share of frames whose whole set of receptacles is right, and recall / precision of
+pairs right, the share of frames whose whole set of receptacles is right, and recall / precision of
 "shown". A high score says the frames' content reaches the language model linearly readable; a
 policy that still ignores it is limited by what its language model learnt, not by its encoder.
 
@@ -117,7 +117,7 @@ def main() -> None:
     y_train, y_val = labels(train_shown), labels(val_shown)
     print(f"{len(train_images)} train / {len(val_images)} val room frames, {len(types)} receptacle types; "
           f"a type is shown in {y_val.mean().item():.1%} of (frame, type) pairs ({time.perf_counter() - t0:.0f}s)")
-    print("| checkpoint | bits right | whole set right | recall | precision |")
+    print("| checkpoint | (frame, type) right | whole set right | recall | precision |")
     print("|---|---:|---:|---:|---:|")
     for path in args.checkpoints:
         scores = fit_probe(image_features(path, train_images), y_train, image_features(path, val_images), y_val)
