@@ -61,17 +61,17 @@ class _HistoryRecorder(ScriptedPolicy):
         return super().act(inputs)
 
 
-def test_history_lists_the_executed_actions_unless_asked_for_every_attempt():
+def test_history_lists_every_attempt_unless_asked_for_the_executed_actions():
     task = make_task("pick", "Mug", task_id="h")
     # Pick before arriving is rejected; so is an unparseable output.
     script = ["Pick(Mug)", "Navigate(CounterTop)", "gibberish", "Pick(Mug)", "TaskCompleted()"]
     executed = _HistoryRecorder({"h": script})
-    [ep] = run_episodes(executed, FakeEnv, [task], progress=False)
+    [ep] = run_episodes(executed, FakeEnv, [task], progress=False, history_actions="executed")
     assert ep.executable == [False, True, False, True, True] and ep.success
     assert executed.seen == [[], [], ["Navigate(CounterTop)"], ["Navigate(CounterTop)"],
                              ["Navigate(CounterTop)", "Pick(Mug)"]]
     attempted = _HistoryRecorder({"h": script})
-    [again] = run_episodes(attempted, FakeEnv, [task], progress=False, history_actions="attempted")
+    [again] = run_episodes(attempted, FakeEnv, [task], progress=False)  # the default
     assert again.actions == ep.actions and again.executable == ep.executable
     assert attempted.seen[-1] == ["Pick(Mug)", "Navigate(CounterTop)", "Pick(Mug)"]  # unparseable: never listed
     with pytest.raises(SvllError, match="history_actions must be one of executed, attempted"):
