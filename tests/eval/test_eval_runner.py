@@ -74,7 +74,7 @@ def test_history_lists_every_attempt_unless_asked_for_the_executed_actions():
     [again] = run_episodes(attempted, FakeEnv, [task], progress=False)  # the default
     assert again.actions == ep.actions and again.executable == ep.executable
     assert attempted.seen[-1] == ["Pick(Mug)", "Navigate(CounterTop)", "Pick(Mug)"]  # unparseable: never listed
-    with pytest.raises(SvllError, match="history_actions must be one of executed, attempted"):
+    with pytest.raises(SvllError, match="history_actions must be one of attempted, executed"):
         run_episodes(executed, FakeEnv, [task], progress=False, history_actions="all")
 
 

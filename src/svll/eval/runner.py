@@ -43,7 +43,7 @@ DEFAULT_STEP_LIMITS: dict[str, int] = {"search": 22, "manipulation": 24, "transp
 
 _TERMINATE = "TaskCompleted()"
 
-HISTORY_ACTIONS: tuple[str, ...] = ("executed", "attempted")
+HISTORY_ACTIONS: tuple[str, ...] = ("attempted", "executed")
 """What the policy's history lists: every parsed action (default) or only the executed ones."""
 
 StepHook = Callable[[PolicyInput, Oracle, str], str]
@@ -90,10 +90,9 @@ class _Live:
     oracle: Oracle
     history: list[str] = field(default_factory=list)
     done: bool = False
-    history_actions: str = "attempted"
 
 
-def _start(env: Env, task: EnvTask, index: int, limits: Mapping[str, int], history_actions: str) -> _Live:
+def _start(env: Env, task: EnvTask, index: int, limits: Mapping[str, int]) -> _Live:
     limit = step_limit(task.category, limits)
     expert_length = task.expert_length
     key_actions = task.spec.get("key_actions")
@@ -109,10 +108,10 @@ def _start(env: Env, task: EnvTask, index: int, limits: Mapping[str, int], histo
         task_id=task.task_id, task=task.instruction, category=task.category, seed=task.seed,
         expert_steps=int(expert_length), key_actions=[str(a) for a in key_actions], state_keys=[oracle.state_key],
     )
-    return _Live(env, task, index, limit, result, observation, oracle, history_actions=history_actions)
+    return _Live(env, task, index, limit, result, observation, oracle)
 
 
-def _advance(live: _Live, text: str, loop_k: int, stop_on_loop: bool) -> None:
+def _advance(live: _Live, text: str, loop_k: int, stop_on_loop: bool, history_actions: str) -> None:
     """Apply one policy output to a live episode and record the step."""
     env, ep = live.env, live.result
     parsed = parse_action_lenient(text, env.known_objects)
@@ -124,7 +123,7 @@ def _advance(live: _Live, text: str, loop_k: int, stop_on_loop: bool) -> None:
     ep.executable.append(bool(info.executable) and action is not None)
     ep.violations.append(violation)
     ep.state_keys.append(info.state_key)
-    if action is not None and (live.history_actions == "attempted" or ep.executable[-1]):
+    if action is not None and (history_actions == "attempted" or ep.executable[-1]):
         live.history.append(action)
     if not ep.loop and len(ep.state_keys) > loop_k and window_is_loop(ep.state_keys[-(loop_k + 1) :]):
         ep.loop, ep.loop_step = True, ep.steps
@@ -193,7 +192,7 @@ def run_episodes(
         while pending or live:
             while pending and free_envs:
                 i = pending.pop()
-                live.append(_start(free_envs.pop(), tasks[i], i, limits, history_actions))
+                live.append(_start(free_envs.pop(), tasks[i], i, limits))
             inputs = [
                 PolicyInput(
                     images=list(lv.observation.images), task=lv.task.instruction, history=list(lv.history),
@@ -209,7 +208,7 @@ def run_episodes(
                 text = text if isinstance(text, str) else ""
                 if step_hook is not None:
                     text = step_hook(inp, lv.oracle, text)
-                _advance(lv, text, loop_k, stop_on_loop)
+                _advance(lv, text, loop_k, stop_on_loop, history_actions)
             for lv in [lv for lv in live if lv.done]:
                 live.remove(lv)
                 free_envs.append(lv.env)
