@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from svll import losses
 from svll.atomic import atomic_write_text
@@ -102,6 +102,20 @@ class TrainSection(Section):
     resume: bool = Field(False, description="Continue from the last checkpoint in output_dir (same config).")
 
 
+class SFTTrainSection(TrainSection):
+    """Training settings of Stages 1 and 2, which may give the vision tower its own learning rates."""
+
+    vision_learning_rate: float | None = Field(
+        None,
+        gt=0,
+        description="Peak learning rate of the vision encoder (patch embedding and blocks) when it trains "
+        "(freeze.vision_encoder: false); null: learning_rate. Follows the same schedule.",
+    )
+    merger_learning_rate: float | None = Field(
+        None, gt=0, description="Peak learning rate of the vision-language merger (null: learning_rate)."
+    )
+
+
 class SFTStageConfig(Section):
     """Shared shape of Stage 1 and Stage 2 (supervised fine-tuning of the next action)."""
 
@@ -112,7 +126,16 @@ class SFTStageConfig(Section):
     freeze: FreezeSection = Field(default_factory=FreezeSection)
     data: DataSection
     prompt: PromptSection
-    train: TrainSection = Field(default_factory=TrainSection)
+    train: SFTTrainSection = Field(default_factory=SFTTrainSection)
+
+    @model_validator(mode="after")
+    def _tower_rates_train_something(self) -> SFTStageConfig:
+        # A learning rate for parameters this stage freezes would change nothing: say so, not ignore it.
+        if self.freeze.vision_encoder and self.train.vision_learning_rate is not None:
+            raise ValueError("train.vision_learning_rate is set but freeze.vision_encoder is true (the encoder is frozen)")
+        if self.freeze.vision_encoder and not self.freeze.train_merger and self.train.merger_learning_rate is not None:
+            raise ValueError("train.merger_learning_rate is set but the merger is frozen (freeze.train_merger: false)")
+        return self
 
 
 class Stage1Data(DataSection):

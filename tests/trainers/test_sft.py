@@ -8,8 +8,9 @@ from transformers import AutoModelForImageTextToText
 from conftest import ER_SAMPLE
 from svll.config import load_config, load_saved_config
 from svll.data.collator import SFTCollator, StepEncoder
-from svll.modeling import freeze_vision_encoder, load_model_and_processor
-from svll.trainers.sft import run_sft
+from svll.errors import ConfigError
+from svll.modeling import apply_freeze, freeze_vision_encoder, load_model_and_processor
+from svll.trainers.sft import optimizer_groups, run_sft
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -108,3 +109,50 @@ def test_merger_can_be_frozen_too(tiny_model_dir):
     summary = freeze_vision_encoder(model, train_merger=False)
     assert not any(p.requires_grad for p in model.model.visual.parameters())
     assert summary.frozen == sum(p.numel() for p in model.model.visual.parameters())
+
+
+def test_optimizer_groups_give_the_vision_tower_its_own_rates(tiny_model_dir):
+    model, _ = load_model_and_processor(str(tiny_model_dir))
+    apply_freeze(model, vision_encoder=False)
+    names = {id(p): n for n, p in model.named_parameters()}
+    decay = {n for n in names.values() if n.endswith("weight") and "norm" not in n}
+    groups = optimizer_groups(model, decay_names=decay, weight_decay=0.1, learning_rate=1e-3,
+                              vision_learning_rate=5e-3, merger_learning_rate=2e-3)
+    assert groups[0]["name"] == "language" and groups[0]["lr"] == 1e-3  # the Trainer logs the first group's rate
+    seen = [id(p) for g in groups for p in g["params"]]
+    assert sorted(seen) == sorted(id(p) for p in model.parameters()) and len(seen) == len(set(seen))
+    for g in groups:
+        part = {names[id(p)].split("visual.")[-1].split(".")[0] if "visual." in names[id(p)] else "lm"
+                for p in g["params"]}
+        want = {"language": {"lm"}, "merger": {"merger"}, "vision": {"patch_embed", "blocks"}}[g["name"]]
+        assert part <= want, (g["name"], part)
+        assert g["lr"] == {"language": 1e-3, "vision": 5e-3, "merger": 2e-3}[g["name"]]
+        assert g["weight_decay"] == (0.1 if names[id(g["params"][0])] in decay else 0.0)
+    # Unset rates fall back to learning_rate; frozen parameters are in no group.
+    freeze_vision_encoder(model, train_merger=True)
+    groups = optimizer_groups(model, decay_names=decay, weight_decay=0.0, learning_rate=1e-3)
+    assert {g["name"] for g in groups} == {"language", "merger"} and {g["lr"] for g in groups} == {1e-3}
+
+
+def test_vision_learning_rate_trains_the_tower_at_its_own_rate(tiny_model_dir, tmp_path):
+    # A vanishing vision rate leaves the encoder (nearly) where it was while the merger and the language
+    # model train at the stage's rate: the groups reach the optimizer and follow the schedule.
+    out = tmp_path / "stage2"
+    run_sft(_cfg("stage2", tiny_model_dir, out, "train.max_steps=3", "freeze.vision_encoder=false",
+                 "train.vision_learning_rate=1e-9", "data.eval_fraction=0"), progress=False)
+    before, after = _weights(tiny_model_dir), _weights(out)
+    vision = [k for k in before if "visual." in k and "merger." not in k]
+    others = [k for k in before if k not in vision]
+    assert vision and others
+    for k in vision:
+        assert torch.allclose(before[k], after[k], atol=1e-7), f"vision weight {k} moved at lr 1e-9"
+    assert sum(not torch.allclose(before[k], after[k], atol=1e-4) for k in others) > 0.9 * len(others)
+
+
+def test_tower_rates_for_frozen_parts_are_config_errors(tiny_model_dir, tmp_path):
+    with pytest.raises(ConfigError, match="vision_learning_rate.*freeze.vision_encoder is true"):
+        _cfg("stage2", tiny_model_dir, tmp_path, "train.vision_learning_rate=1e-3")
+    with pytest.raises(ConfigError, match="merger_learning_rate.*merger is frozen"):
+        _cfg("stage2", tiny_model_dir, tmp_path, "freeze.train_merger=false", "train.merger_learning_rate=1e-3")
+    with pytest.raises(ConfigError, match="vision_learning_rate"):  # Stage 3 trains a LoRA adapter only
+        load_config(REPO / "configs" / "tiny" / "stage3.yaml", ["train.vision_learning_rate=1e-3"], stage="stage3")

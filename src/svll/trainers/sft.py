@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from torch import nn
 from transformers import Trainer, set_seed
 
 from svll.config import SFTStageConfig, save_config
@@ -30,6 +31,7 @@ from svll.errors import SvllError
 from svll.eval.offline import predict_actions
 from svll.losses import sft_token_loss
 from svll.modeling import apply_freeze, load_model_and_processor
+from svll.modeling.freeze import vision_tower
 from svll.trainers.args import to_training_arguments
 from svll.trainers.common import (
     ResumeFullWeightsMixin,
@@ -52,9 +54,76 @@ class SFTTrainer(ResumeFullWeightsMixin, Trainer):
     1-rank loss curve with the same global batch (tests/test_distributed.py).
     """
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        *args: Any,
+        vision_learning_rate: float | None = None,
+        merger_learning_rate: float | None = None,
+        **kwargs: Any,
+    ) -> None:
         kwargs.setdefault("compute_loss_func", _sft_loss)
+        self.tower_learning_rates = (vision_learning_rate, merger_learning_rate)
         super().__init__(*args, **kwargs)
+
+    def create_optimizer(self, model: Any = None) -> Any:
+        """The stock optimizer, with the vision encoder and merger in groups of their own learning rate
+        when ``vision_learning_rate`` / ``merger_learning_rate`` were given (:func:`optimizer_groups`)."""
+        if self.optimizer is not None or self.tower_learning_rates == (None, None):
+            return super().create_optimizer(model)
+        opt_model = self.model if model is None else model
+        groups = optimizer_groups(
+            opt_model,
+            decay_names=set(self.get_decay_parameter_names(opt_model)),
+            weight_decay=self.args.weight_decay,
+            learning_rate=self.args.learning_rate,
+            vision_learning_rate=self.tower_learning_rates[0],
+            merger_learning_rate=self.tower_learning_rates[1],
+        )
+        optimizer_cls, optimizer_kwargs = self.get_optimizer_cls_and_kwargs(self.args, opt_model)
+        if {"params", "model", "optimizer_dict"} & set(optimizer_kwargs):
+            raise SvllError(f"optimizer {self.args.optim!r} builds its own parameter groups; "
+                            "train.vision_learning_rate / merger_learning_rate need a standard one (adamw_torch)")
+        self.optimizer = optimizer_cls(groups, **optimizer_kwargs)
+        return self.optimizer
+
+
+def optimizer_groups(
+    model: nn.Module,
+    *,
+    decay_names: set[str],
+    weight_decay: float,
+    learning_rate: float,
+    vision_learning_rate: float | None = None,
+    merger_learning_rate: float | None = None,
+) -> list[dict[str, Any]]:
+    """The trainable parameters in optimizer groups: (language model, vision encoder, merger) x (decayed, not).
+
+    Each group's ``lr`` is its peak learning rate (the encoder's ``vision_learning_rate``, the merger's
+    ``merger_learning_rate``, ``None`` meaning ``learning_rate``); the scheduler scales every group alike.
+    The language model's groups come first, so the learning rate the Trainer logs (its first group's)
+    stays ``learning_rate``'s schedule. Empty groups are left out.
+    """
+    visual = vision_tower(model)
+    merger = {id(p) for p in visual.merger.parameters()}
+    encoder = {id(p) for p in visual.parameters()} - merger
+    rates = {
+        "language": learning_rate,
+        "vision": vision_learning_rate if vision_learning_rate is not None else learning_rate,
+        "merger": merger_learning_rate if merger_learning_rate is not None else learning_rate,
+    }
+    buckets: dict[tuple[str, bool], list[nn.Parameter]] = {}
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        part = "merger" if id(p) in merger else "vision" if id(p) in encoder else "language"
+        buckets.setdefault((part, name in decay_names), []).append(p)
+    return [
+        {"params": buckets[part, decayed], "lr": rates[part], "weight_decay": weight_decay if decayed else 0.0,
+         "name": part}
+        for part in rates
+        for decayed in (True, False)
+        if (part, decayed) in buckets
+    ]
 
 
 def _sft_loss(outputs: Any, labels: Any, num_items_in_batch: Any = None) -> Any:
@@ -129,6 +198,8 @@ def run_sft(cfg: SFTStageConfig, *, progress: bool = True) -> SFTResult:
     args.disable_tqdm = not progress
     trainer = SFTTrainer(
         model=model,
+        vision_learning_rate=cfg.train.vision_learning_rate,
+        merger_learning_rate=cfg.train.merger_learning_rate,
         args=args,
         train_dataset=records_dataset([s.to_dict() for s in train_steps], [s.images for s in train_steps]),
         # Logits only where a target token is predicted: the same loss, a fraction of the LM-head cost.
