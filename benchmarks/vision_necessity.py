@@ -12,8 +12,14 @@ ones too (the pipeline config's ``eval.history_actions``; ``eval.history_actions
 only the executed ones). If history alone decided the next action, the two would succeed equally often; the issue's
 target is ``SR(blank) <= 0.5 * SR(real)``. The last line prints the ratio.
 
+Closed-loop SR on 300 episodes moves by several points between runs, so each model is also scored
+teacher-forced on the expert steps of 150 val-split episodes (``--val-episodes``; about 1,000
+steps, a minute a model): next-action accuracy overall, on the steps decidable from the frame, and
+by where the agent is: the entrance (the first step), a room view after ``Observe()``, a close-up.
+A model that reads the frames beats the blind one most where only the frame tells the answer.
+
     python benchmarks/vision_necessity.py [--config configs/demo.yaml] [--recipe direct|staged]
-        [--eval-episodes 300] [--arms real,blank] [--out DIR] [KEY=VALUE ...]
+        [--eval-episodes 300] [--val-episodes 150] [--arms real,blank] [--out DIR] [KEY=VALUE ...]
 
 KEY=VALUE pairs override the pipeline config, e.g. ``stage2.overrides.train.max_steps=600``.
 ``--arms real`` (or ``blank``) trains one run only, so the two can run side by side on two cores in
@@ -23,6 +29,7 @@ separate processes (the data is generated from the same seeds, so both see the s
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import tempfile
@@ -39,6 +46,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", default=str(REPO / "configs" / "demo.yaml"), help="pipeline config of the recipe")
     parser.add_argument("--eval-episodes", type=int, default=300, help="held-out closed-loop episodes (default: 300)")
+    parser.add_argument("--val-episodes", type=int, default=150,
+                        help="val-split expert episodes for teacher-forced accuracy (default: 150; 0: none)")
     parser.add_argument("--out", default=None, help="keep the runs here (default: a temporary directory)")
     parser.add_argument("--recipe", choices=["direct", "staged"], default="direct",
                         help="direct: the config's Direct Stage 2 from the base; staged: its Stage 1 then Stage 2")
@@ -51,6 +60,8 @@ def main() -> None:
         parser.error(f"--arms takes real and/or blank, got {args.arms!r}")
     if args.eval_episodes < 1:
         parser.error(f"--eval-episodes must be >= 1, got {args.eval_episodes}")
+    if args.val_episodes < 0:
+        parser.error(f"--val-episodes must be >= 0, got {args.val_episodes}")
 
     import torch
     from PIL import Image
@@ -58,6 +69,7 @@ def main() -> None:
     from svll.data.embodied_reasoner import read_embodied_reasoner
     from svll.data.records import write_steps
     from svll.eval.environments import EnvOptions, build_env
+    from svll.eval.offline import predict_actions
     from svll.eval.policies import PolicyOptions, build_policy
     from svll.eval.results import build_results
     from svll.eval.runner import DEFAULT_STEP_LIMITS, run_episodes
@@ -98,6 +110,12 @@ def main() -> None:
                      labels=d.labels, categories=d.categories, perturb_rate=d.perturb_rate, tasks_only=True,
                      progress=False)
     setup = build_env("sim", EnvOptions(tasks_file=str(root / "test" / "tasks.jsonl")))
+    val_steps = {}
+    if args.val_episodes:
+        generate_dataset(root / "val", episodes=args.val_episodes, seed=0, split="val", image_size=d.image_size,
+                         perturb_rate=d.perturb_rate, categories=d.categories, labels=d.labels, progress=False)
+        val_steps["real"] = read_embodied_reasoner(root / "val" / "train.json").steps
+        val_steps["blank"] = [dataclasses.replace(s, images=[str(blank)] * len(s.images)) for s in val_steps["real"]]
     rows = {}
     for name in arms:
         t = time.perf_counter()
@@ -121,12 +139,41 @@ def main() -> None:
         print(f"{name:>5}: final loss {loss:.3f}, SR {100 * sr['value']:.1f}% "
               f"[{100 * sr['ci95'][0]:.1f}, {100 * sr['ci95'][1]:.1f}] on {sr['n']} episodes, "
               f"VAR {100 * var['value']:.1f}%  (trained {secs:.0f}s)", flush=True)
-        (root / f"{name}_results.json").write_text(json.dumps(res["metrics"], indent=1))
+        metrics = dict(res["metrics"])
+        if val_steps:
+            steps_v = val_steps[name]
+            preds = predict_actions(policy.model, policy.encoder, steps_v, batch_size=32, progress=False)
+            acc = accuracy_by_kind(steps_v, preds.predicted, preds.expected)
+            metrics["val_next_action_accuracy"] = acc
+            print(f"{name:>5}: next-action accuracy on {acc['all']['n']} val steps: "
+                  + ", ".join(f"{k} {v['accuracy']:.2f}" for k, v in acc.items()), flush=True)
+        (root / f"{name}_results.json").write_text(json.dumps(metrics, indent=1))
     print(f"runs in {root}; total {time.perf_counter() - t0:.0f}s")
     if len(rows) == 2:
         real, blind = rows["real"][0]["value"], rows["blank"][0]["value"]
         ratio = blind / real if real > 0 else float("inf")
         print(f"SR_real={real:.3f} SR_blank={blind:.3f} ratio_blank_over_real={ratio:.3f}")
+
+
+def step_kind(step) -> str:
+    """Where the agent is at an expert step: ``entrance`` (the first step), ``room`` (the three frames
+    after ``Observe()``) or ``close-up`` (at a receptacle)."""
+    if not step.history:
+        return "entrance"
+    return "room" if len(step.images) == 3 else "close-up"
+
+
+def accuracy_by_kind(steps, predicted, expected) -> dict[str, dict[str, float]]:
+    """Teacher-forced next-action accuracy: ``all``, ``decidable`` (``meta.decidable_from_frame``) and
+    per :func:`step_kind`; each ``{"accuracy", "n"}``."""
+    groups: dict[str, list[bool]] = {"all": [], "decidable": [], "entrance": [], "room": [], "close-up": []}
+    for step, p, e in zip(steps, predicted, expected, strict=True):
+        hit = p == e
+        groups["all"].append(hit)
+        groups[step_kind(step)].append(hit)
+        if step.meta.get("decidable_from_frame"):
+            groups["decidable"].append(hit)
+    return {k: {"accuracy": sum(v) / len(v), "n": len(v)} for k, v in groups.items() if v}
 
 
 if __name__ == "__main__":
