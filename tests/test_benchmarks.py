@@ -6,8 +6,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 
@@ -31,7 +29,6 @@ def test_accuracy_by_kind_groups_steps_by_where_the_agent_is():
     assert acc["close-up"] == {"accuracy": 0.5, "n": 2}
 
 
-@pytest.mark.slow
 def test_vision_necessity_runs_both_arms(tmp_path):
     out = subprocess.run(
         [sys.executable, str(REPO / "benchmarks" / "vision_necessity.py"), "--out", str(tmp_path),
