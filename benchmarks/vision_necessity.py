@@ -21,6 +21,13 @@ A model that reads the frames beats the blind one most where only the frame tell
     python benchmarks/vision_necessity.py [--config configs/demo.yaml] [--recipe direct|staged]
         [--eval-episodes 300] [--val-episodes 150] [--arms real,blank] [--out DIR] [KEY=VALUE ...]
 
+Pooling runs (different model seeds, say) into one ratio with a 95% interval, without training:
+
+    python benchmarks/vision_necessity.py --pool DIR [DIR ...]
+
+reads the ``real_results.json`` and ``blank_results.json`` in each DIR (an ``--out`` directory) and
+prints each run's SR, the pooled SRs and the pooled ratio with its interval (Katz's log method).
+
 KEY=VALUE pairs override the pipeline config, e.g. ``stage2.overrides.train.max_steps=600``.
 ``--arms real`` (or ``blank``) trains one run only, so the two can run side by side on two cores in
 separate processes (the data is generated from the same seeds, so both see the same episodes).
@@ -31,6 +38,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import tempfile
 import time
@@ -54,7 +62,15 @@ def main() -> None:
     parser.add_argument("overrides", nargs="*", help="KEY=VALUE overrides of the pipeline config")
     parser.add_argument("--arms", default="real,blank",
                         help="which runs to train and evaluate, comma-separated (default: real,blank)")
+    parser.add_argument("--pool", nargs="+", metavar="DIR", default=None,
+                        help="train nothing: pool the results JSONs of these --out directories into one ratio")
     args = parser.parse_args()
+    if args.pool:
+        try:
+            print_pooled(args.pool)
+        except (OSError, ValueError, KeyError) as exc:
+            parser.error(str(exc))
+        return
     arms = [a.strip() for a in args.arms.split(",") if a.strip()]
     if not arms or any(a not in ("real", "blank") for a in arms):
         parser.error(f"--arms takes real and/or blank, got {args.arms!r}")
@@ -153,6 +169,66 @@ def main() -> None:
         real, blind = rows["real"][0]["value"], rows["blank"][0]["value"]
         ratio = blind / real if real > 0 else float("inf")
         print(f"SR_real={real:.3f} SR_blank={blind:.3f} ratio_blank_over_real={ratio:.3f}")
+
+
+def read_successes(path: Path) -> tuple[int, int]:
+    """``(successes, episodes)`` from an ``ARM_results.json`` (its ``SR`` metric)."""
+    try:
+        data = json.loads(path.read_text())
+        sr = (data["metrics"] if "metrics" in data else data)["SR"]  # the benchmark's file or `svll eval --out`
+        n = int(sr["n"])
+        return round(float(sr["value"]) * n), n
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: no SR metric with 'value' and 'n' ({exc})") from exc
+
+
+def pooled_ratio(real: list[tuple[int, int]], blank: list[tuple[int, int]]) -> dict[str, float]:
+    """Pooled SRs and the ratio SR_blank / SR_real with a 95% interval (Katz's log method; 0.5 added to
+    every count when a success or failure count is 0).
+
+    Args:
+        real, blank: ``(successes, episodes)`` of each run of the arm.
+
+    Returns:
+        ``{"real", "blank", "n_real", "n_blank", "ratio", "ci_low", "ci_high"}``.
+    """
+    k1, n1 = sum(k for k, _ in real), sum(n for _, n in real)
+    k2, n2 = sum(k for k, _ in blank), sum(n for _, n in blank)
+    if n1 == 0 or n2 == 0:
+        raise ValueError("each arm needs at least one episode")
+    if k1 == 0:
+        raise ValueError("the real-frame runs never succeeded: the ratio is undefined")
+    ratio = (k2 / n2) / (k1 / n1)
+    a, b = (k1, n1), (k2, n2)
+    if min(k1, k2, n1 - k1, n2 - k2) == 0:
+        a, b = (k1 + 0.5, n1 + 0.5), (k2 + 0.5, n2 + 0.5)
+    se = math.sqrt(1 / a[0] - 1 / a[1] + 1 / b[0] - 1 / b[1])
+    centre = math.log((b[0] / b[1]) / (a[0] / a[1]))
+    return {"real": k1 / n1, "blank": k2 / n2, "n_real": n1, "n_blank": n2, "ratio": ratio,
+            "ci_low": math.exp(centre - 1.96 * se), "ci_high": math.exp(centre + 1.96 * se)}
+
+
+def print_pooled(dirs: list[str]) -> None:
+    """Print each run's SRs, then the pooled SRs and ratio (see :func:`pooled_ratio`)."""
+    arms: dict[str, list[tuple[int, int]]] = {"real": [], "blank": []}
+    for d in dirs:
+        found = False
+        for arm in arms:
+            path = Path(d) / f"{arm}_results.json"
+            if path.is_file():
+                k, n = read_successes(path)
+                arms[arm].append((k, n))
+                found = True
+                print(f"{path}: SR {100 * k / n:.1f}% ({k}/{n})")
+        if not found:
+            raise ValueError(f"{d}: no real_results.json or blank_results.json")
+    for arm, runs in arms.items():
+        if not runs:
+            raise ValueError(f"no {arm}_results.json among {', '.join(dirs)}")
+    p = pooled_ratio(arms["real"], arms["blank"])
+    print(f"pooled: SR_real={p['real']:.3f} ({len(arms['real'])} runs, {p['n_real']} episodes) "
+          f"SR_blank={p['blank']:.3f} ({len(arms['blank'])} runs, {p['n_blank']} episodes) "
+          f"ratio_blank_over_real={p['ratio']:.3f} [{p['ci_low']:.3f}, {p['ci_high']:.3f}]")
 
 
 def step_kind(step) -> str:
