@@ -256,3 +256,19 @@ def test_cli_runs_the_tiny_pipeline(tmp_path: Path) -> None:
     assert again.returncode == 0 and f"{len(STEPS) - 1} done before, 1 to run, from report" in again.stdout
     bad = subprocess.run([*cmd, "stage2.overrides.train.lerning_rate=1"], capture_output=True, text=True, cwd=REPO)
     assert bad.returncode == 2 and "lerning_rate" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_unset_later_train_options_leave_stage_fingerprints_as_before(tmp_path):
+    # A run directory made before train.vision_learning_rate / merger_learning_rate existed must not
+    # train again after an upgrade: unset, they are not part of what the fingerprint hashes.
+    from svll.pipeline import _LATER_TRAIN_OPTIONS, _stage_fingerprint_config
+
+    demo = REPO / "configs" / "demo.yaml"
+    plain = resolve_stage_configs(load_pipeline_config(demo, [f"output_dir={tmp_path}"]), source=str(demo))
+    for name in ("stage1", "stage2", "direct_stage2"):
+        train = _stage_fingerprint_config(plain[name])["train"]
+        assert not set(_LATER_TRAIN_OPTIONS) & set(train), name
+    set_ = resolve_stage_configs(load_pipeline_config(demo, [
+        f"output_dir={tmp_path}", "stage2.overrides.train.vision_learning_rate=1e-3"]), source=str(demo))
+    assert _stage_fingerprint_config(set_["stage2"])["train"]["vision_learning_rate"] == 1e-3
+    assert _stage_fingerprint_config(set_["stage1"]) == _stage_fingerprint_config(plain["stage1"])

@@ -778,9 +778,18 @@ class Pipeline:
         return {"report": str(path), "line": str(path)}
 
 
+_LATER_TRAIN_OPTIONS = ("vision_learning_rate", "merger_learning_rate")
+"""Train keys added after runs existed: left out of a fingerprint while unset, so that a run directory
+made before them is not trained again after an upgrade."""
+
+
 def _stage_fingerprint_config(cfg: StageConfig) -> dict[str, Any]:
     dumped = cfg.model_dump(mode="json")
-    dumped.get("train", {}).pop("resume", None)  # how it got there, not what it is
+    train = dumped.get("train", {})
+    train.pop("resume", None)  # how it got there, not what it is
+    for key in _LATER_TRAIN_OPTIONS:
+        if key in train and train[key] is None:
+            del train[key]
     return dumped
 
 
