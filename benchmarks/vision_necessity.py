@@ -13,8 +13,8 @@ only the executed ones). If history alone decided the next action, the two would
 target is ``SR(blank) <= 0.5 * SR(real)``. The last line prints the ratio.
 
 Closed-loop SR on 300 episodes moves by several points between runs, so each model is also scored
-teacher-forced on the expert steps of 150 val-split episodes (``--val-episodes``; about 1,000
-steps, a minute a model): next-action accuracy overall, on the steps decidable from the frame, and
+teacher-forced on the expert steps of 150 val-split episodes (``--val-episodes``; 1,040 steps; a
+3,500-step arm spends 36 s outside training, this and the closed-loop scoring included): next-action accuracy overall, on the steps decidable from the frame, and
 by where the agent is: the entrance (the first step), a room view after ``Observe()``, a close-up.
 A model that reads the frames beats the blind one most where only the frame tells the answer.
 
