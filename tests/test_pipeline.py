@@ -272,3 +272,19 @@ def test_unset_later_train_options_leave_stage_fingerprints_as_before(tmp_path):
         f"output_dir={tmp_path}", "stage2.overrides.train.vision_learning_rate=1e-3"]), source=str(demo))
     assert _stage_fingerprint_config(set_["stage2"])["train"]["vision_learning_rate"] == 1e-3
     assert _stage_fingerprint_config(set_["stage1"]) == _stage_fingerprint_config(plain["stage1"])
+
+
+def test_prefs_roll_out_under_the_evaluation_history_unless_told(tmp_path):
+    from svll.pipeline import _prefs_fingerprint_config, prefs_history
+
+    def cfg(*extra):
+        return load_pipeline_config(TINY, [f"output_dir={tmp_path}", *extra])
+
+    assert prefs_history(cfg()) == "attempted"
+    assert prefs_history(cfg("eval.history_actions=executed")) == "executed"
+    assert prefs_history(cfg("eval.history_actions=executed", "prefs.history_actions=attempted")) == "attempted"
+    # Unchanged fingerprints for the setting every earlier run had; the resolved setting otherwise.
+    assert "history_actions" not in _prefs_fingerprint_config(cfg(), 0, {})
+    assert _prefs_fingerprint_config(cfg("eval.history_actions=executed"), 0, {})["history_actions"] == "executed"
+    with pytest.raises(ConfigError, match="history_actions"):
+        cfg("prefs.history_actions=all")

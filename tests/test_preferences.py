@@ -13,6 +13,7 @@ import pytest
 
 from svll.data.records import read_pairs
 from svll.envs.sim import SimEnv, sim_task
+from svll.errors import SvllError
 from svll.eval.policies.base import PolicyInput
 from svll.eval.violations import classify_violation
 from svll.preferences import PrefsOptions, build_preferences, counterfactual_action
@@ -205,3 +206,30 @@ def test_prefs_build_on_a_tiny_stage2_checkpoint_then_stage3_trains(tmp_path: Pa
                "train.batch_size=2", "--no-progress")
     assert out.returncode == 0, out.stderr
     assert (tmp_path / "s3" / "adapter_model.safetensors").is_file()
+
+
+class RejectedFirst(Scripted):
+    """Tries ``Pick(Apple)`` first (rejected: nothing is within reach at the entrance), then acts as
+    :class:`Scripted` with its violation at step 2."""
+
+    def act(self, inputs):
+        out = super().act(inputs)
+        return ["Pick(Apple)" if inp.step == 0 else a for inp, a in zip(inputs, out, strict=True)]
+
+
+def test_rollouts_follow_the_history_setting(tmp_path: Path) -> None:
+    # The rejected first action is in the prompt history of the step-2 pair under the default
+    # "attempted", and not under "executed".
+    def run(history: str, out: Path):
+        opts = PrefsOptions(target_pairs=1000, progress=False, history_actions=history)
+        return build_preferences(RejectedFirst(2), _env, _tasks(24), out, opts)
+
+    attempted, executed = run("attempted", tmp_path / "a"), run("executed", tmp_path / "e")
+    assert attempted.summary["history_actions"] == "attempted" and executed.summary["history_actions"] == "executed"
+    at_2 = {h: [p.prompt.history for p in r.pairs if p.prompt.step == 2] for h, r in
+            (("attempted", attempted), ("executed", executed))}
+    assert at_2["attempted"] and len(at_2["attempted"]) == len(at_2["executed"])
+    assert all(len(h) == 2 and h[0] == "Pick(Apple)" for h in at_2["attempted"])
+    assert [h[1:] for h in at_2["attempted"]] == at_2["executed"]
+    with pytest.raises(SvllError, match="history_actions"):
+        build_preferences(RejectedFirst(2), _env, _tasks(1), tmp_path / "x", PrefsOptions(history_actions="all"))

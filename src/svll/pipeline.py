@@ -193,6 +193,9 @@ class PrefsSection(Section):
     include_invalid: bool = Field(False, description="Also keep parseable, non-executable sampled actions (invalid_action).")
     batch_size: int = Field(16, ge=1, description="Episodes live at once.")
     chunk_episodes: int = Field(32, ge=1, description="Episodes rolled out between checks of the target.")
+    history_actions: Literal["attempted", "executed"] | None = Field(
+        None, description="What the rollouts' history lists (null: eval.history_actions, the protocol Stage 3 is judged by)."
+    )
 
 
 class PipelineEval(Section):
@@ -537,8 +540,7 @@ class Pipeline:
                    (lay.stage(name) / "train_report.json",), resumable=True)
               for name, deps in (("stage1", ("data", "base")), ("stage2", ("data", "stage1")),
                                  ("direct_stage2", ("data", "base")))),
-            Step("prefs", ("stage2",), {**cfg.prefs.model_dump(mode="json"), "seed": prefs_seed, **gen,
-                                        "device": cfg.eval.device},
+            Step("prefs", ("stage2",), _prefs_fingerprint_config(cfg, prefs_seed, gen),
                  lambda resume: self._run_prefs(prefs_seed), (lay.prefs,), (lay.prefs / "pairs.jsonl",)),
             Step("stage3", ("stage2", "prefs"), stage_cfg["stage3"], self._stage_runner("stage3"), (lay.stage("stage3"),),
                  (lay.stage("stage3") / "train_report.json",), resumable=True),
@@ -726,7 +728,8 @@ class Pipeline:
         options = PrefsOptions(target_pairs=p.target_pairs, continue_with=p.continue_with,
                                include_invalid=p.include_invalid, max_per_type=p.max_per_type,
                                counterfactual=p.counterfactual, chunk_episodes=p.chunk_episodes,
-                               batch_size=p.batch_size, seed=seed, progress=self.progress)
+                               batch_size=p.batch_size, seed=seed, progress=self.progress,
+                               history_actions=prefs_history(self.cfg))
         result = build_preferences(policy, setup.factory, setup.tasks, self.layout.prefs, options)
         s = result.summary
         rollout = sum(v["rollout"] for v in s["by_type"].values())
@@ -776,6 +779,21 @@ class Pipeline:
     def _run_report(self, resume: bool) -> dict[str, Any]:
         path = write_pipeline_report(self)
         return {"report": str(path), "line": str(path)}
+
+
+def prefs_history(cfg: PipelineConfig) -> str:
+    """The history setting of the preference rollouts: ``prefs.history_actions``, else ``eval.history_actions``."""
+    return cfg.prefs.history_actions or cfg.eval.history_actions
+
+
+def _prefs_fingerprint_config(cfg: PipelineConfig, seed: int, gen: dict[str, Any]) -> dict[str, Any]:
+    dumped = {**cfg.prefs.model_dump(mode="json"), "seed": seed, **gen, "device": cfg.eval.device}
+    # Resolved, and only when it is not the setting every run had before the key existed: such runs'
+    # preference pairs (and their Stage 3) are not rebuilt after an upgrade.
+    del dumped["history_actions"]
+    if prefs_history(cfg) != "attempted":
+        dumped["history_actions"] = prefs_history(cfg)
+    return dumped
 
 
 _LATER_TRAIN_OPTIONS = ("vision_learning_rate", "merger_learning_rate")
@@ -967,7 +985,8 @@ def write_pipeline_report(pipeline: Pipeline) -> Path:
     if summary:
         out += ["", "## Preference pairs (Stage 3 data)", "",
                 f"Rolled out from SVLL-Stage 2 with temperature {cfg.prefs.temperature} on {cfg.prefs.split}-split tasks "
-                f"(continuing with the {cfg.prefs.continue_with}'s action); counterfactual fill "
+                f"(continuing with the {cfg.prefs.continue_with}'s action; "
+                f"{summary.get('history_actions', 'attempted')} actions in the history); counterfactual fill "
                 f"{'on' if cfg.prefs.counterfactual else 'off'} — pairs synthesised from expert states are counted "
                 "apart from the policy's own violations.", "", "```", format_summary(summary), "```"]
 

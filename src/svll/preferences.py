@@ -40,7 +40,7 @@ from svll.data.records import PreferencePair, Step, write_pairs
 from svll.envs.base import Env, EnvTask, Oracle
 from svll.errors import SvllError
 from svll.eval.policies.base import Policy, PolicyInput
-from svll.eval.runner import DEFAULT_STEP_LIMITS, run_episodes
+from svll.eval.runner import DEFAULT_STEP_LIMITS, HISTORY_ACTIONS, run_episodes
 from svll.eval.violations import VIOLATIONS, classify_violation
 
 __all__ = ["INVALID_ACTION", "PrefsOptions", "PrefsResult", "build_preferences", "counterfactual_action"]
@@ -63,6 +63,9 @@ class PrefsOptions:
         batch_size: episodes live at once.
         seed: seeds the counterfactual choice of a violating action.
         progress: progress bars.
+        history_actions: what the policy's history lists in the rollouts: ``attempted`` (every parsed
+            action) or ``executed`` (see :func:`svll.eval.runner.run_episodes`); roll out under the
+            history the policy will be evaluated with.
     """
 
     target_pairs: int = 1000
@@ -74,6 +77,7 @@ class PrefsOptions:
     batch_size: int = 16
     seed: int = 0
     progress: bool = True
+    history_actions: str = "attempted"
 
 
 @dataclass
@@ -195,7 +199,7 @@ def _rollout(
             break
         chunk = list(tasks[start : start + options.chunk_episodes])
         episodes = run_episodes(policy, env_factory, chunk, step_limits=step_limits, batch_size=options.batch_size,
-                                progress=options.progress, step_hook=hook)
+                                progress=options.progress, step_hook=hook, history_actions=options.history_actions)
         run += len(chunk)
         if options.include_invalid:
             for ep in episodes:
@@ -245,6 +249,8 @@ def build_preferences(
         raise SvllError("--include-invalid needs --continue policy (a non-executed action's effect is unknown)")
     if opts.target_pairs < 1:
         raise SvllError(f"target_pairs must be >= 1, got {opts.target_pairs}")
+    if opts.history_actions not in HISTORY_ACTIONS:
+        raise SvllError(f"history_actions must be one of {', '.join(HISTORY_ACTIONS)}, got {opts.history_actions!r}")
     kinds = VIOLATION_TYPES + ((INVALID_ACTION,) if opts.include_invalid else ())
     cap = opts.max_per_type if opts.max_per_type is not None else math.ceil(opts.target_pairs / len(VIOLATION_TYPES))
     out = Path(out_dir)
@@ -277,6 +283,7 @@ def build_preferences(
         "target_pairs": opts.target_pairs,
         "max_per_type": cap,
         "continue_with": opts.continue_with,
+        "history_actions": opts.history_actions,
         "by_type": {k: {"rollout": by_source[(k, "rollout")], "counterfactual": by_source[(k, "counterfactual")]}
                     for k in kinds},
         "episodes": episodes,
@@ -356,6 +363,9 @@ def add_prefs_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--counterfactual", action="store_true",
                    help="synthesise pairs from expert states for types the policy left short (marked)")
     p.add_argument("--batch-size", type=int, default=16, help="episodes live at once")
+    p.add_argument("--history-actions", choices=list(HISTORY_ACTIONS), default=HISTORY_ACTIONS[0],
+                   help="what the policy's history lists: every action tried (attempted, the default) or only "
+                        "the executed ones; use the history the policy is evaluated with")
     p.add_argument("--out", required=True, help="output directory (pairs.jsonl, summary.json, images/)")
     p.add_argument("--device", default=None, help="hf: cuda, cpu, ... (default: cuda when available)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -379,7 +389,7 @@ def run_prefs_build(args: argparse.Namespace) -> int:
     options = PrefsOptions(
         target_pairs=args.target_pairs, continue_with=args.continue_with, include_invalid=args.include_invalid,
         max_per_type=args.max_per_type, counterfactual=args.counterfactual, batch_size=args.batch_size,
-        seed=args.seed, progress=not args.no_progress,
+        seed=args.seed, progress=not args.no_progress, history_actions=args.history_actions,
     )
     result = build_preferences(policy, setup.factory, setup.tasks, args.out, options)
     print(format_summary(result.summary))
