@@ -288,3 +288,16 @@ def test_prefs_roll_out_under_the_evaluation_history_unless_told(tmp_path):
     assert _prefs_fingerprint_config(cfg("eval.history_actions=executed"), 0, {})["history_actions"] == "executed"
     with pytest.raises(ConfigError, match="history_actions"):
         cfg("prefs.history_actions=all")
+
+
+def test_recovery_demonstrations_under_executed_history_are_flagged(tmp_path):
+    from svll.pipeline import config_warnings
+
+    def cfg(*extra):
+        return load_pipeline_config(TINY, [f"output_dir={tmp_path}", *extra])
+
+    assert config_warnings(cfg()) == []
+    assert config_warnings(cfg("data.mistake_rate=0.1")) == []
+    assert config_warnings(cfg("eval.history_actions=executed")) == []
+    (warning,) = config_warnings(cfg("data.mistake_rate=0.1", "eval.history_actions=executed"))
+    assert "data.mistake_rate" in warning and "histories differ" in warning

@@ -1004,6 +1004,16 @@ def write_pipeline_report(pipeline: Pipeline) -> Path:
 # ---------------------------------------------------------------------------------------------------
 
 
+def config_warnings(cfg: PipelineConfig) -> list[str]:
+    """Settings that are valid together but probably not meant: each a sentence saying why."""
+    out = []
+    if cfg.data.mistake_rate and cfg.eval.history_actions == "executed":
+        out.append("data.mistake_rate keeps rejected mistakes in later steps' history (the attempted convention), "
+                   "while eval.history_actions=executed leaves rejected actions out: the training and evaluation "
+                   "histories differ")
+    return out
+
+
 def run_pipeline(cfg: PipelineConfig, *, from_step: str | None = None, progress: bool = True,
                  echo: Callable[[str], None] = print, command: str | None = None) -> PipelineResult:
     """Run the pipeline ``cfg`` describes, skipping steps already done with the same fingerprint.
@@ -1019,6 +1029,8 @@ def run_pipeline(cfg: PipelineConfig, *, from_step: str | None = None, progress:
         The run directory, the report path and what happened to each step.
     """
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+    for warning in config_warnings(cfg):
+        echo(f"svll pipeline: warning: {warning}")
     pipeline = Pipeline(cfg, progress=progress, echo=echo, command=command)
     if cfg.threads is None:
         return pipeline.run(from_step)
