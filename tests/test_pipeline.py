@@ -290,7 +290,7 @@ def test_prefs_roll_out_under_the_evaluation_history_unless_told(tmp_path):
         cfg("prefs.history_actions=all")
 
 
-def test_recovery_demonstrations_under_executed_history_are_flagged(tmp_path):
+def test_recovery_demonstrations_with_another_history_than_evaluation_are_flagged(tmp_path):
     from svll.pipeline import config_warnings
 
     def cfg(*extra):
@@ -299,5 +299,8 @@ def test_recovery_demonstrations_under_executed_history_are_flagged(tmp_path):
     assert config_warnings(cfg()) == []
     assert config_warnings(cfg("data.mistake_rate=0.1")) == []
     assert config_warnings(cfg("eval.history_actions=executed")) == []
-    (warning,) = config_warnings(cfg("data.mistake_rate=0.1", "eval.history_actions=executed"))
-    assert "data.mistake_rate" in warning and "histories differ" in warning
+    # data.mistake_history follows eval.history_actions unless set otherwise.
+    assert config_warnings(cfg("data.mistake_rate=0.1", "eval.history_actions=executed")) == []
+    (warning,) = config_warnings(cfg("data.mistake_rate=0.1", "eval.history_actions=executed",
+                                     "data.mistake_history=attempted"))
+    assert "data.mistake_history=attempted" in warning and "histories differ" in warning

@@ -68,6 +68,7 @@ def _sim_generate(args: argparse.Namespace) -> int:
         categories=args.categories,
         perturb_rate=args.perturb_rate,
         mistake_rate=args.mistake_rate,
+        mistake_history=args.mistake_history,
         tasks_only=args.tasks_only,
         progress=not args.no_progress,
     )
@@ -170,6 +171,9 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--mistake-rate", type=float, default=0.0,
                      help="recovery demonstrations: chance before each expert step of a deliberate mistake "
                           "(kept in later steps' history, never a training target)")
+    gen.add_argument("--mistake-history", choices=["attempted", "executed"], default="attempted",
+                     help="a rejected mistake stays in later steps' history (attempted, the default, as in "
+                          "svll eval's default) or is a <|feedback|> turn in no history (executed)")
     gen.add_argument("--labels", action="store_true", help="write type names on the frames")
     gen.add_argument("--tasks-only", action="store_true", help="write tasks.jsonl only (an evaluation task list)")
     gen.add_argument("--no-progress", action="store_true", help="no progress bar")

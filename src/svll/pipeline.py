@@ -146,6 +146,11 @@ class PipelineData(Section):
         description="Recovery demonstrations in the training data: chance of a deliberate mistake before each expert "
         "step (in later steps' history, never a target). Held-out tasks are unaffected.",
     )
+    mistake_history: Literal["attempted", "executed"] | None = Field(
+        None,
+        description="Where a rejected mistake goes: in later steps' history (attempted) or a <|feedback|> turn in no "
+        "history (executed); null: eval.history_actions, so training and evaluation histories agree.",
+    )
     categories: list[str] = Field(default_factory=lambda: list(CATEGORIES), description="Task categories, round-robin by seed.")
     labels: bool = Field(False, description="Write type names on the frames.")
 
@@ -528,7 +533,9 @@ class Pipeline:
             d.train_seed + d.train_episodes if cfg.prefs.split == "train" else 0)
         all_steps = [
             Step("data", (), {"episodes": d.train_episodes, "seed": d.train_seed, "split": "train", **gen,
-                              **({"mistake_rate": d.mistake_rate} if d.mistake_rate else {})},
+                              **({"mistake_rate": d.mistake_rate} if d.mistake_rate else {}),
+                              **({"mistake_history": mistake_history(cfg)}
+                                 if d.mistake_rate and mistake_history(cfg) != "attempted" else {})},
                  self._run_data, (lay.train_data,), (lay.train_data / "train.json",)),
             Step("eval_tasks", (), {"episodes": cfg.eval.episodes, "seed": cfg.eval.seed, "split": "test", **gen},
                  self._run_eval_tasks, (lay.test_tasks.parent,), (lay.test_tasks,)),
@@ -666,7 +673,8 @@ class Pipeline:
         d = self.cfg.data
         r = generate_dataset(self.layout.train_data, episodes=d.train_episodes, seed=d.train_seed, split="train",
                              image_size=d.image_size, labels=d.labels, categories=d.categories,
-                             perturb_rate=d.perturb_rate, mistake_rate=d.mistake_rate, progress=self.progress)
+                             perturb_rate=d.perturb_rate, mistake_rate=d.mistake_rate,
+                             mistake_history=mistake_history(self.cfg), progress=self.progress)
         return {"episodes": r.n_episodes, "steps": r.n_steps, "decidable": r.n_decidable, "images": r.n_images,
                 "seeds": list(r.seeds), "split": r.split,
                 "mistakes": r.n_mistakes,
@@ -779,6 +787,11 @@ class Pipeline:
     def _run_report(self, resume: bool) -> dict[str, Any]:
         path = write_pipeline_report(self)
         return {"report": str(path), "line": str(path)}
+
+
+def mistake_history(cfg: PipelineConfig) -> str:
+    """Where the training data's rejected mistakes go: ``data.mistake_history``, else ``eval.history_actions``."""
+    return cfg.data.mistake_history or cfg.eval.history_actions
 
 
 def prefs_history(cfg: PipelineConfig) -> str:
@@ -1007,10 +1020,10 @@ def write_pipeline_report(pipeline: Pipeline) -> Path:
 def config_warnings(cfg: PipelineConfig) -> list[str]:
     """Settings that are valid together but probably not meant: each a sentence saying why."""
     out = []
-    if cfg.data.mistake_rate and cfg.eval.history_actions == "executed":
-        out.append("data.mistake_rate keeps rejected mistakes in later steps' history (the attempted convention), "
-                   "while eval.history_actions=executed leaves rejected actions out: the training and evaluation "
-                   "histories differ")
+    if cfg.data.mistake_rate and mistake_history(cfg) != cfg.eval.history_actions:
+        out.append(f"data.mistake_history={mistake_history(cfg)} (where rejected mistakes go in the training "
+                   f"histories) differs from eval.history_actions={cfg.eval.history_actions}: the training and "
+                   "evaluation histories differ")
     return out
 
 

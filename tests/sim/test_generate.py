@@ -209,3 +209,37 @@ def test_recovery_demonstrations_keep_mistakes_in_history_but_never_as_targets(t
     assert manifest["mistake_rate"] == 0.3 and manifest["n_mistakes"] == len(mistakes)
     res = _cli("sim", "generate", "--episodes", "2", "--out", str(tmp_path / "x"), "--mistake-rate", "2")
     assert res.returncode != 0 and "--mistake-rate" in res.stderr
+
+
+def test_recovery_demonstrations_under_executed_history_answer_rejected_mistakes_with_feedback(tmp_path: Path) -> None:
+    # The same episodes as with the default: executed mistakes stay steps (in later history, never
+    # targets); rejected ones become <|feedback|> turns, so they are in no step and no history.
+    args = ["sim", "generate", "--episodes", "16", "--mistake-rate", "0.3", "--no-progress"]
+    assert _cli(*args, "--out", str(tmp_path / "a")).returncode == 0
+    res = _cli(*args, "--out", str(tmp_path / "e"), "--mistake-history", "executed")
+    assert res.returncode == 0, res.stderr
+    attempted = read_embodied_reasoner(tmp_path / "a" / "train.json")
+    executed = read_embodied_reasoner(tmp_path / "e" / "train.json")
+    rejected = [s for s in attempted.steps if s.meta.get("mistake") and s.meta["executed"] is False]
+    assert rejected, "no rejected mistake: the test would be vacuous"
+    assert executed.n_failed_actions == len(rejected)
+    assert len(executed.steps) == len(attempted.steps) - len(rejected)
+    assert not any(s.meta.get("mistake") and s.meta["executed"] is False for s in executed.steps)
+    assert any(s.meta.get("mistake") for s in executed.steps)  # the executed mistakes are still there
+    # Each episode's history is its attempted history without the rejected mistakes.
+    dropped = {(s.episode_id, s.step) for s in rejected}
+    for ep in {s.episode_id for s in attempted.steps}:
+        a = [s for s in attempted.steps if s.episode_id == ep]
+        e = [s for s in executed.steps if s.episode_id == ep]
+        kept = [s for s in a if (s.episode_id, s.step) not in dropped]
+        assert [s.action for s in e] == [s.action for s in kept]
+        for sa, se in zip(kept, e, strict=True):
+            gone = [x.action for x in a[: sa.step] if (x.episode_id, x.step) in dropped]
+            want = list(sa.history)
+            for g in gone:
+                want.remove(g)
+            assert se.history == want
+            assert [Path(i).read_bytes() for i in se.images] == [Path(i).read_bytes() for i in sa.images]
+    manifest = json.loads((tmp_path / "e" / "manifest.json").read_text())
+    assert manifest["mistake_history"] == "executed"
+    assert _cli(*args, "--out", str(tmp_path / "x"), "--mistake-history", "all").returncode != 0

@@ -7,7 +7,9 @@
   one object per step (assistant turn) with ``decidable_from_frame``, ``category``, ``subtype``,
   ``task_id`` and ``perturbation`` (what changed on its own just before this step's frame, or null),
   plus ``mistake: true`` and ``executed`` on the deliberate mistakes of recovery demonstrations
-  (``mistake_rate``); the reader puts it into each step's ``meta``.
+  (``mistake_rate``); the reader puts it into each step's ``meta``. With ``mistake_history="executed"``
+  a rejected mistake is answered by a ``<|feedback|>`` turn instead, so the reader counts it as a failed
+  action, neither a step nor in any history.
 - ``images/<run>/<task_id>/<step>_<k>.png``: the frames (``<run>`` names the generation settings, so
   a rerun with other settings never overwrites files the previous ``train.json`` points to).
 - ``tasks.jsonl``: one task a line (:func:`task_line`), what evaluation replays
@@ -33,6 +35,7 @@ from typing import Any
 from PIL import Image, ImageDraw
 
 from svll.actions import to_embodied_reasoner
+from svll.data.embodied_reasoner import FEEDBACK_TAG
 from svll.sim.episode import ExpertEpisode, SimError, make_instance, run_expert
 from svll.sim.render import encode_png, frame_size, load_font, render_views
 from svll.sim.splits import split_seeds
@@ -111,12 +114,22 @@ def _write_atomic(path: Path, data: bytes) -> None:
         raise
 
 
-def episode_record(episode: ExpertEpisode, image_paths: list[list[str]]) -> dict[str, Any]:
+MISTAKE_HISTORIES: tuple[str, ...] = ("attempted", "executed")
+"""Where a rejected deliberate mistake goes: in later steps' history, or answered by ``<|feedback|>``."""
+
+
+def episode_record(
+    episode: ExpertEpisode, image_paths: list[list[str]], *, mistake_history: str = "attempted"
+) -> dict[str, Any]:
     """The Embodied-Reasoner record of an expert episode.
 
     Args:
         episode: the episode.
         image_paths: per step, the paths (relative to train.json) of the frames it saw.
+        mistake_history: ``attempted`` (default): a rejected mistake is answered like any action and
+            stays in later steps' history, as closed-loop evaluation's default history keeps a
+            policy's rejected actions; ``executed``: it is answered by a ``<|feedback|>`` turn, so it
+            is in no history and no step (matching ``history_actions="executed"``).
 
     Returns:
         ``{"id", "messages", "images", "step_meta"}``.
@@ -140,8 +153,10 @@ def episode_record(episode: ExpertEpisode, image_paths: list[list[str]]) -> dict
             what = "these new images above (left, rear, right)" if len(paths) == 3 else "this new image above"
             last = episode.steps[t - 1].result
             # A rejected mistake is answered like any action (no <|feedback|> turn): it stays in the
-            # history, as a policy's own rejected action does in closed loop.
-            done = (f"Your previous \"{previous}\" could not be done: {last.feedback} You still see {what}."
+            # history, as a policy's own rejected action does in closed loop; or, under the executed
+            # convention, by a <|feedback|> turn that keeps it out of every history.
+            failed = FEEDBACK_TAG + " " if not last.executed and mistake_history == "executed" else ""
+            done = (f"{failed}Your previous \"{previous}\" could not be done: {last.feedback} You still see {what}."
                     if not last.executed else f"After executing your previous \"{previous}\", you get {what}.")
             text = (
                 f"{tags}{done}\nTo complete your task, "
@@ -154,6 +169,8 @@ def episode_record(episode: ExpertEpisode, image_paths: list[list[str]]) -> dict
         messages.append({"role": "assistant", "content": f"{step.decision.thought} <DecisionMaking>{phrase}</DecisionMaking>"})
         previous = phrase
         before = episode.steps[t - 1].result.perturbation if t > 0 else None
+        if step.mistake and not step.result.executed and mistake_history == "executed":
+            continue  # a failed action to the reader: it has no step, so no step_meta entry
         step_meta.append(
             {
                 "decidable_from_frame": step.decision.decidable_from_frame,
@@ -210,6 +227,7 @@ def generate_dataset(
     categories: Sequence[str] = CATEGORIES,
     perturb_rate: float = 0.1,
     mistake_rate: float = 0.0,
+    mistake_history: str = "attempted",
     tasks_only: bool = False,
     progress: bool = True,
 ) -> GenerationReport:
@@ -229,6 +247,8 @@ def generate_dataset(
             expert step (see :func:`~svll.sim.episode.run_expert`); marked ``mistake`` in
             ``step_meta``, they are in later steps' history but never a training target. The task
             list (``tasks.jsonl``) always holds the clean expert episode.
+        mistake_history: where a rejected mistake goes (see :func:`episode_record`): ``attempted``
+            (in later steps' history) or ``executed`` (a ``<|feedback|>`` turn, in no history).
         tasks_only: write tasks.jsonl and manifest.json only (no images, no train.json): an
             evaluation task list.
         progress: show a progress bar (on a terminal).
@@ -252,6 +272,8 @@ def generate_dataset(
         raise SimError(f"--perturb-rate must be in [0, 1], got {perturb_rate}")
     if not 0.0 <= mistake_rate <= 1.0:
         raise SimError(f"--mistake-rate must be in [0, 1], got {mistake_rate}")
+    if mistake_history not in MISTAKE_HISTORIES:
+        raise SimError(f"--mistake-history must be one of {', '.join(MISTAKE_HISTORIES)}, got {mistake_history!r}")
     try:
         size = frame_size(image_size)
     except ValueError as exc:
@@ -263,6 +285,8 @@ def generate_dataset(
                     categories=list(categories), perturb_rate=perturb_rate)
     if mistake_rate:
         settings["mistake_rate"] = mistake_rate  # absent when 0: earlier runs keep their names
+        if mistake_history != "attempted":
+            settings["mistake_history"] = mistake_history
     run = _run_name(**settings)
     records: list[dict[str, Any]] = []
     task_lines: list[str] = []
@@ -287,7 +311,7 @@ def generate_dataset(
                     rels.append(rel)
                 paths.append(rels)
                 n_images += len(rels)
-            records.append(episode_record(episode, paths))
+            records.append(episode_record(episode, paths, mistake_history=mistake_history))
         n_steps += len(episode.steps)
         n_decidable += sum(st.decision.decidable_from_frame for st in episode.steps if not st.mistake)
         n_mistakes += sum(st.mistake for st in episode.steps)
