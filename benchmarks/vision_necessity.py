@@ -90,7 +90,7 @@ def main() -> None:
     from svll.eval.results import build_results
     from svll.eval.runner import DEFAULT_STEP_LIMITS, run_episodes
     from svll.modeling import save_tiny_model
-    from svll.pipeline import load_pipeline_config, resolve_stage_configs
+    from svll.pipeline import load_pipeline_config, mistake_history, resolve_stage_configs
     from svll.sim.generate import generate_dataset
     from svll.trainers.sft import run_sft
 
@@ -104,8 +104,8 @@ def main() -> None:
     t0 = time.perf_counter()
     d = cfg.data
     generate_dataset(root / "data", episodes=d.train_episodes, seed=d.train_seed, image_size=d.image_size,
-                     perturb_rate=d.perturb_rate, mistake_rate=d.mistake_rate, categories=d.categories,
-                     labels=d.labels, progress=False)
+                     perturb_rate=d.perturb_rate, mistake_rate=d.mistake_rate, mistake_history=mistake_history(cfg),
+                     categories=d.categories, labels=d.labels, progress=False)
     steps = read_embodied_reasoner(root / "data" / "train.json").steps
     write_steps(steps, root / "real.jsonl")
     blank = root / "blank.png"
