@@ -261,21 +261,29 @@ def test_cli_runs_the_tiny_pipeline(tmp_path: Path) -> None:
 def test_unset_later_train_options_leave_stage_fingerprints_as_before(tmp_path):
     # A run directory made before train.vision_learning_rate / merger_learning_rate existed must not
     # train again after an upgrade: unset, they are not part of what the fingerprint hashes.
-    from svll.pipeline import _LATER_TRAIN_OPTIONS, _stage_fingerprint_config
+    from svll.pipeline import _stage_fingerprint_config, fingerprint
+
+    def before_the_keys(stage_cfg):
+        dumped = _stage_fingerprint_config(stage_cfg)
+        for key in ("vision_learning_rate", "merger_learning_rate"):
+            del dumped["train"][key]
+        return dumped
 
     demo = REPO / "configs" / "demo.yaml"
     plain = resolve_stage_configs(load_pipeline_config(demo, [f"output_dir={tmp_path}"]), source=str(demo))
     for name in ("stage1", "stage2", "direct_stage2"):
-        train = _stage_fingerprint_config(plain[name])["train"]
-        assert not set(_LATER_TRAIN_OPTIONS) & set(train), name
+        assert fingerprint(name, _stage_fingerprint_config(plain[name]), {}) == \
+            fingerprint(name, before_the_keys(plain[name]), {}), name
     set_ = resolve_stage_configs(load_pipeline_config(demo, [
         f"output_dir={tmp_path}", "stage2.overrides.train.vision_learning_rate=1e-3"]), source=str(demo))
     assert _stage_fingerprint_config(set_["stage2"])["train"]["vision_learning_rate"] == 1e-3
+    assert fingerprint("stage2", _stage_fingerprint_config(set_["stage2"]), {}) != \
+        fingerprint("stage2", _stage_fingerprint_config(plain["stage2"]), {})
     assert _stage_fingerprint_config(set_["stage1"]) == _stage_fingerprint_config(plain["stage1"])
 
 
 def test_prefs_roll_out_under_the_evaluation_history_unless_told(tmp_path):
-    from svll.pipeline import _prefs_fingerprint_config, prefs_history
+    from svll.pipeline import Pipeline, fingerprint, prefs_history
 
     def cfg(*extra):
         return load_pipeline_config(TINY, [f"output_dir={tmp_path}", *extra])
@@ -284,8 +292,15 @@ def test_prefs_roll_out_under_the_evaluation_history_unless_told(tmp_path):
     assert prefs_history(cfg("eval.history_actions=executed")) == "executed"
     assert prefs_history(cfg("eval.history_actions=executed", "prefs.history_actions=attempted")) == "attempted"
     # Unchanged fingerprints for the setting every earlier run had; the resolved setting otherwise.
-    assert "history_actions" not in _prefs_fingerprint_config(cfg(), 0, {})
-    assert _prefs_fingerprint_config(cfg("eval.history_actions=executed"), 0, {})["history_actions"] == "executed"
+    def prefs_step(c):
+        return next(s for s in Pipeline(c, progress=False, echo=lambda _: None)._build_steps() if s.name == "prefs")
+
+    default = prefs_step(cfg())
+    before_the_key = {k: v for k, v in default.config.items() if k != "history_actions"}
+    assert fingerprint("prefs", default.config, {}) == fingerprint("prefs", before_the_key, {})
+    assert prefs_step(cfg("eval.history_actions=executed")).config["history_actions"] == "executed"
+    assert fingerprint("prefs", prefs_step(cfg("eval.history_actions=executed")).config, {}) != \
+        fingerprint("prefs", default.config, {})
     with pytest.raises(ConfigError, match="history_actions"):
         cfg("prefs.history_actions=all")
 

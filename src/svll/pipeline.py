@@ -438,9 +438,29 @@ class Step:
     resumable: bool = False
 
 
+LATER_DEFAULTS: dict[str, Any] = {
+    "vision_learning_rate": None,  # train.*, Stages 1-2
+    "merger_learning_rate": None,
+    "history_actions": "attempted",  # eval.*; the prefs step's (resolved)
+    "mistake_history": "attempted",  # the data step's (resolved)
+}
+"""Config keys added after run directories existed, with the value that does what every run did before
+them. A key holding that value is left out of a fingerprint (at any depth), so an upgrade retrains or
+re-evaluates nothing that the key leaves unchanged."""
+
+
+def _without_later_defaults(config: Any) -> Any:
+    if isinstance(config, dict):
+        return {k: _without_later_defaults(v) for k, v in config.items()
+                if not (k in LATER_DEFAULTS and v == LATER_DEFAULTS[k])}
+    return config
+
+
 def fingerprint(step: str, config: dict[str, Any], inputs: dict[str, str]) -> str:
-    """sha256 of the step name, its resolved config and the run ids of the steps it reads."""
-    text = json.dumps({"step": step, "config": config, "inputs": inputs}, sort_keys=True, default=str)
+    """sha256 of the step name, its resolved config (less :data:`LATER_DEFAULTS` at their defaults) and
+    the run ids of the steps it reads."""
+    text = json.dumps({"step": step, "config": _without_later_defaults(config), "inputs": inputs},
+                      sort_keys=True, default=str)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
@@ -533,9 +553,8 @@ class Pipeline:
             d.train_seed + d.train_episodes if cfg.prefs.split == "train" else 0)
         all_steps = [
             Step("data", (), {"episodes": d.train_episodes, "seed": d.train_seed, "split": "train", **gen,
-                              **({"mistake_rate": d.mistake_rate} if d.mistake_rate else {}),
-                              **({"mistake_history": mistake_history(cfg)}
-                                 if d.mistake_rate and mistake_history(cfg) != "attempted" else {})},
+                              **({"mistake_rate": d.mistake_rate, "mistake_history": mistake_history(cfg)}
+                                 if d.mistake_rate else {})},
                  self._run_data, (lay.train_data,), (lay.train_data / "train.json",)),
             Step("eval_tasks", (), {"episodes": cfg.eval.episodes, "seed": cfg.eval.seed, "split": "test", **gen},
                  self._run_eval_tasks, (lay.test_tasks.parent,), (lay.test_tasks,)),
@@ -547,7 +566,8 @@ class Pipeline:
                    (lay.stage(name) / "train_report.json",), resumable=True)
               for name, deps in (("stage1", ("data", "base")), ("stage2", ("data", "stage1")),
                                  ("direct_stage2", ("data", "base")))),
-            Step("prefs", ("stage2",), _prefs_fingerprint_config(cfg, prefs_seed, gen),
+            Step("prefs", ("stage2",), {**cfg.prefs.model_dump(mode="json"), "seed": prefs_seed, **gen,
+                                        "device": cfg.eval.device, "history_actions": prefs_history(cfg)},
                  lambda resume: self._run_prefs(prefs_seed), (lay.prefs,), (lay.prefs / "pairs.jsonl",)),
             Step("stage3", ("stage2", "prefs"), stage_cfg["stage3"], self._stage_runner("stage3"), (lay.stage("stage3"),),
                  (lay.stage("stage3") / "train_report.json",), resumable=True),
@@ -799,28 +819,9 @@ def prefs_history(cfg: PipelineConfig) -> str:
     return cfg.prefs.history_actions or cfg.eval.history_actions
 
 
-def _prefs_fingerprint_config(cfg: PipelineConfig, seed: int, gen: dict[str, Any]) -> dict[str, Any]:
-    dumped = {**cfg.prefs.model_dump(mode="json"), "seed": seed, **gen, "device": cfg.eval.device}
-    # Resolved, and only when it is not the setting every run had before the key existed: such runs'
-    # preference pairs (and their Stage 3) are not rebuilt after an upgrade.
-    del dumped["history_actions"]
-    if prefs_history(cfg) != "attempted":
-        dumped["history_actions"] = prefs_history(cfg)
-    return dumped
-
-
-_LATER_TRAIN_OPTIONS = ("vision_learning_rate", "merger_learning_rate")
-"""Train keys added after runs existed: left out of a fingerprint while unset, so that a run directory
-made before them is not trained again after an upgrade."""
-
-
 def _stage_fingerprint_config(cfg: StageConfig) -> dict[str, Any]:
     dumped = cfg.model_dump(mode="json")
-    train = dumped.get("train", {})
-    train.pop("resume", None)  # how it got there, not what it is
-    for key in _LATER_TRAIN_OPTIONS:
-        if key in train and train[key] is None:
-            del train[key]
+    dumped.get("train", {}).pop("resume", None)  # how it got there, not what it is
     return dumped
 
 
