@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from svll.data.records import HISTORY_ACTIONS
 from svll.errors import SvllError
 from svll.eval.commands import add_eval_parser, add_report_parser
 from svll.pipeline import add_pipeline_parser
@@ -171,7 +172,7 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--mistake-rate", type=float, default=0.0,
                      help="recovery demonstrations: chance before each expert step of a deliberate mistake "
                           "(kept in later steps' history, never a training target)")
-    gen.add_argument("--mistake-history", choices=["attempted", "executed"], default="attempted",
+    gen.add_argument("--mistake-history", choices=list(HISTORY_ACTIONS), default=HISTORY_ACTIONS[0],
                      help="a rejected mistake stays in later steps' history (attempted, the default, as in "
                           "svll eval's default) or is a <|feedback|> turn in no history (executed)")
     gen.add_argument("--labels", action="store_true", help="write type names on the frames")

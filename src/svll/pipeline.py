@@ -60,6 +60,7 @@ from svll.config import (
     apply_overrides,
     read_yaml,
 )
+from svll.data.records import HistoryActions
 from svll.errors import ConfigError, SvllError
 
 __all__ = [
@@ -146,7 +147,7 @@ class PipelineData(Section):
         description="Recovery demonstrations in the training data: chance of a deliberate mistake before each expert "
         "step (in later steps' history, never a target). Held-out tasks are unaffected.",
     )
-    mistake_history: Literal["attempted", "executed"] | None = Field(
+    mistake_history: HistoryActions | None = Field(
         None,
         description="Where a rejected mistake goes: in later steps' history (attempted) or a <|feedback|> turn in no "
         "history (executed); null: eval.history_actions, so training and evaluation histories agree.",
@@ -198,7 +199,7 @@ class PrefsSection(Section):
     include_invalid: bool = Field(False, description="Also keep parseable, non-executable sampled actions (invalid_action).")
     batch_size: int = Field(16, ge=1, description="Episodes live at once.")
     chunk_episodes: int = Field(32, ge=1, description="Episodes rolled out between checks of the target.")
-    history_actions: Literal["attempted", "executed"] | None = Field(
+    history_actions: HistoryActions | None = Field(
         None, description="What the rollouts' history lists (null: eval.history_actions, the protocol Stage 3 is judged by)."
     )
 
@@ -217,7 +218,7 @@ class PipelineEval(Section):
     )
     loop_k: int = Field(4, ge=1, description="Loop window: K actions, K+1 states.")
     stop_on_loop: bool = Field(False, description="End an episode at a detected loop.")
-    history_actions: Literal["attempted", "executed"] = Field(
+    history_actions: HistoryActions = Field(
         "attempted", description="What a policy's history lists: every parsed action, rejected ones too, or only "
         "the executed ones (the paper's h_t; a greedy policy then stalls on a rejected action)."
     )

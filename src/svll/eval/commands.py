@@ -6,6 +6,7 @@ import argparse
 import glob
 import time
 
+from svll.data.records import HISTORY_ACTIONS
 from svll.errors import SvllError
 
 __all__ = ["add_eval_parser", "add_report_parser", "run_eval", "run_report"]
@@ -60,7 +61,7 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
                    help="override a category's step limit (search 22, manipulation 24, transport 30, composite 36)")
     p.add_argument("--loop-k", type=int, default=4, help="loop window: K actions, K+1 states")
     p.add_argument("--stop-on-loop", action="store_true", help="end an episode when a loop is detected")
-    p.add_argument("--history-actions", choices=["attempted", "executed"], default="attempted",
+    p.add_argument("--history-actions", choices=list(HISTORY_ACTIONS), default=HISTORY_ACTIONS[0],
                    help="what the policy's history lists: every parsed action, rejected ones too (default), or "
                         "only the executed ones (the paper's h_t; a greedy policy then stalls on a rejected action)")
     p.add_argument("--temperature", type=float, default=0.0, help="0: greedy; above 0: sampling")

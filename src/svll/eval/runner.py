@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from tqdm.auto import tqdm
 
 from svll.actions import parse_action_lenient
+from svll.data.records import HISTORY_ACTIONS
 from svll.envs.base import Env, EnvTask, Observation, Oracle
 from svll.errors import SvllError
 from svll.eval.episode import EpisodeResult
@@ -43,8 +44,6 @@ DEFAULT_STEP_LIMITS: dict[str, int] = {"search": 22, "manipulation": 24, "transp
 
 _TERMINATE = "TaskCompleted()"
 
-HISTORY_ACTIONS: tuple[str, ...] = ("attempted", "executed")
-"""What the policy's history lists: every parsed action (default) or only the executed ones."""
 
 StepHook = Callable[[PolicyInput, Oracle, str], str]
 """``hook(policy_input, oracle, policy_text) -> text_to_apply`` (see :func:`run_episodes`)."""

@@ -36,6 +36,7 @@ from PIL import Image, ImageDraw
 
 from svll.actions import to_embodied_reasoner
 from svll.data.embodied_reasoner import FEEDBACK_TAG
+from svll.data.records import HISTORY_ACTIONS
 from svll.sim.episode import ExpertEpisode, SimError, make_instance, run_expert
 from svll.sim.render import encode_png, frame_size, load_font, render_views
 from svll.sim.splits import split_seeds
@@ -112,10 +113,6 @@ def _write_atomic(path: Path, data: bytes) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-
-
-MISTAKE_HISTORIES: tuple[str, ...] = ("attempted", "executed")
-"""Where a rejected deliberate mistake goes: in later steps' history, or answered by ``<|feedback|>``."""
 
 
 def episode_record(
@@ -272,8 +269,8 @@ def generate_dataset(
         raise SimError(f"--perturb-rate must be in [0, 1], got {perturb_rate}")
     if not 0.0 <= mistake_rate <= 1.0:
         raise SimError(f"--mistake-rate must be in [0, 1], got {mistake_rate}")
-    if mistake_history not in MISTAKE_HISTORIES:
-        raise SimError(f"--mistake-history must be one of {', '.join(MISTAKE_HISTORIES)}, got {mistake_history!r}")
+    if mistake_history not in HISTORY_ACTIONS:
+        raise SimError(f"--mistake-history must be one of {', '.join(HISTORY_ACTIONS)}, got {mistake_history!r}")
     try:
         size = frame_size(image_size)
     except ValueError as exc:
