@@ -44,15 +44,21 @@ def room_frames(split: str, count: int, image_size: int) -> tuple[list, list[tup
     return images, shown
 
 
-def image_features(path: str, images: list, batch: int = 64):
-    """``(N, tokens * hidden)`` float tensor: each frame's vision-tower output tokens, concatenated."""
-    import torch
-
+def image_features(path: str, *image_sets: list, batch: int = 64) -> list:
+    """Per image set, an ``(N, tokens * hidden)`` float tensor: each frame's vision-tower output tokens,
+    concatenated (the checkpoint is loaded once for all the sets)."""
+    from svll.modeling.freeze import vision_tower
     from svll.modeling.loading import load_model_and_processor
 
     model, processor = load_model_and_processor(path)
     model.eval()
-    visual = model.model.visual
+    visual = vision_tower(model)
+    return [_tower_tokens(visual, processor, images, batch) for images in image_sets]
+
+
+def _tower_tokens(visual, processor, images: list, batch: int):
+    import torch
+
     rows = []
     with torch.no_grad():
         for i in range(0, len(images), batch):
@@ -120,7 +126,8 @@ def main() -> None:
     print("| checkpoint | (frame, type) right | whole set right | recall | precision |")
     print("|---|---:|---:|---:|---:|")
     for path in args.checkpoints:
-        scores = fit_probe(image_features(path, train_images), y_train, image_features(path, val_images), y_val)
+        x_train, x_val = image_features(path, train_images, val_images)
+        scores = fit_probe(x_train, y_train, x_val, y_val)
         print(f"| {path} | {scores['bit_accuracy']:.3f} | {scores['exact_sets']:.3f} | "
               f"{scores['recall']:.3f} | {scores['precision']:.3f} |")
 
