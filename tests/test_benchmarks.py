@@ -1,5 +1,6 @@
-"""The vision-necessity benchmark end to end at a toy size: it trains both arms, scores them closed-loop
-and teacher-forced, and prints the ratio line the README quotes."""
+"""The benchmarks that judge the simulator: the vision-necessity benchmark end to end at a toy size (it
+trains both arms, scores them closed-loop and teacher-forced, and prints the ratio line the README
+quotes), and the blind baselines (the lookup tables and the probing script)."""
 
 import json
 import subprocess
@@ -11,6 +12,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 
+import blind_baseline  # noqa: E402
 import vision_necessity  # noqa: E402
 
 
@@ -78,3 +80,57 @@ def test_pool_reads_results_and_names_what_is_missing(tmp_path, capsys):
     (b / "blank_results.json").write_text(json.dumps({"SR": {"n": 50}}))
     with pytest.raises(ValueError, match=r"blank_results.json: no SR metric"):
         vision_necessity.print_pooled([str(a), str(b)])
+
+
+def test_probe_script_fits_the_step_limit_and_uses_the_task_alone():
+    from svll.sim.episode import make_instance
+    from svll.sim.generate import category_for_seed
+    from svll.sim.splits import split_seeds
+    from svll.sim.tasks import STEP_LIMITS
+
+    for seed in split_seeds("test", 0, 120):
+        category = category_for_seed(seed)
+        task = make_instance(seed, category).task
+        script = blind_baseline.probe_script(task, STEP_LIMITS[category])
+        assert script[0] == "Observe()" and script[-1] == "TaskCompleted()"
+        assert len(script) <= STEP_LIMITS[category]
+        assert script == blind_baseline.probe_script(task, STEP_LIMITS[category])
+
+
+def test_scripted_prober_advances_past_rejected_actions_only_under_attempted_history():
+    from svll.envs.sim import SimEnv
+    from svll.sim.episode import make_instance
+    from svll.sim.splits import split_seeds
+    from svll.sim.tasks import STEP_LIMITS
+
+    env = SimEnv(render=False)
+    checked = 0
+    for seed in split_seeds("test", 0, 200):
+        instance = make_instance(seed, "manipulation")
+        task = instance.task
+        if task.subtype not in ("pick", "pick_from_closed"):
+            continue
+        target = task.atoms[0].target
+        script = blind_baseline.probe_script(task, STEP_LIMITS["manipulation"])
+        if f"Navigate({instance.start.location[target]})" not in script:
+            continue
+        # Every probed place but the right one rejects the Pick (and absent ones the Navigate): under the
+        # attempted history the script plays on and finds it; under the executed one it stalls at the
+        # first rejected action, which here is always before the right place unless that comes first.
+        assert blind_baseline._scripted("attempted", env, seed, "manipulation", 0.0)
+        first = script.index(f"Navigate({instance.start.location[target]})")
+        if first > 1:
+            assert not blind_baseline._scripted("executed", env, seed, "manipulation", 0.0)
+        checked += 1
+    assert checked >= 20
+
+
+def test_blind_baseline_prints_every_policy(tmp_path):
+    out = subprocess.run(
+        [sys.executable, str(REPO / "benchmarks" / "blind_baseline.py"), "--train-episodes", "20", "--eval-episodes", "8"],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert out.returncode == 0, out.stderr
+    rows = [line.split()[:2] for line in out.stdout.splitlines()]
+    for row in (["exact", "greedy"], ["roles", "retry"], ["script", "attempted"], ["script", "executed"]):
+        assert row in rows, out.stdout
