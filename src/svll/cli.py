@@ -79,6 +79,7 @@ def _sim_generate(args: argparse.Namespace) -> int:
         f"{report.n_episodes} {report.split} episodes (seeds {report.seeds[0]}..{report.seeds[1]}), "
         f"{report.n_steps} steps ({share:.0%} decidable from the frame"
         + (f"; {report.n_mistakes} deliberate mistakes, never targets" if report.n_mistakes else "")
+        + (f"; {report.n_feedback} rejected mistakes as <|feedback|> turns, not steps" if report.n_feedback else "")
         + f"): {what} in {report.out_dir}"
     )
     return 0

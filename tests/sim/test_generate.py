@@ -242,4 +242,11 @@ def test_recovery_demonstrations_under_executed_history_answer_rejected_mistakes
             assert [Path(i).read_bytes() for i in se.images] == [Path(i).read_bytes() for i in sa.images]
     manifest = json.loads((tmp_path / "e" / "manifest.json").read_text())
     assert manifest["mistake_history"] == "executed"
+    # The counts are the reader's: rejected mistakes are feedback turns, not steps.
+    assert manifest["n_steps"] == len(executed.steps)
+    assert manifest["n_feedback"] == len(rejected)
+    assert manifest["n_mistakes"] == sum(bool(s.meta.get("mistake")) for s in executed.steps)
+    assert f"{len(rejected)} rejected mistakes as <|feedback|> turns" in res.stdout
+    plain = json.loads((tmp_path / "a" / "manifest.json").read_text())
+    assert plain["n_steps"] == len(attempted.steps) and "n_feedback" not in plain
     assert _cli(*args, "--out", str(tmp_path / "x"), "--mistake-history", "all").returncode != 0

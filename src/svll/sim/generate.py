@@ -84,13 +84,16 @@ class GenerationReport:
     Attributes:
         out_dir: the directory.
         n_episodes: episodes (records in train.json, lines in tasks.jsonl).
-        n_steps: steps (assistant turns).
+        n_steps: steps, as the Embodied-Reasoner reader makes them (assistant turns, less those
+            answered by a ``<|feedback|>`` turn).
         n_images: PNG files.
         n_decidable: steps marked ``decidable_from_frame``.
         seeds: the first and last task seed.
         split: the split.
-        n_mistakes: deliberate mistakes of recovery demonstrations (steps marked ``mistake``,
-            included in ``n_steps``; never training targets).
+        n_mistakes: deliberate mistakes of recovery demonstrations that are steps (marked
+            ``mistake``, included in ``n_steps``; never training targets).
+        n_feedback: deliberate mistakes that were rejected and, under ``mistake_history="executed"``,
+            answered by a ``<|feedback|>`` turn: the reader counts them as failed actions, not steps.
     """
 
     out_dir: Path
@@ -101,6 +104,7 @@ class GenerationReport:
     seeds: tuple[int, int]
     split: str
     n_mistakes: int = 0
+    n_feedback: int = 0
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
@@ -287,7 +291,7 @@ def generate_dataset(
     run = _run_name(**settings)
     records: list[dict[str, Any]] = []
     task_lines: list[str] = []
-    n_steps = n_images = n_decidable = n_mistakes = 0
+    n_steps = n_images = n_decidable = n_mistakes = n_feedback = 0
     bar = tqdm(seeds, desc="svll sim generate", unit="episode", disable=None if progress else True)
     for s in bar:
         category = category_for_seed(s, categories)
@@ -309,9 +313,13 @@ def generate_dataset(
                 paths.append(rels)
                 n_images += len(rels)
             records.append(episode_record(episode, paths, mistake_history=mistake_history))
-        n_steps += len(episode.steps)
+        feedback = sum(
+            st.mistake and not st.result.executed for st in episode.steps
+        ) if mistake_history == "executed" else 0
+        n_steps += len(episode.steps) - feedback
         n_decidable += sum(st.decision.decidable_from_frame for st in episode.steps if not st.mistake)
-        n_mistakes += sum(st.mistake for st in episode.steps)
+        n_mistakes += sum(st.mistake for st in episode.steps) - feedback
+        n_feedback += feedback
         line = task_line(clean, split=split, image_size=list(size))
         task_lines.append(json.dumps(line))
     bar.close()
@@ -321,11 +329,14 @@ def generate_dataset(
         _write_atomic(out / "train.json", json.dumps(records, ensure_ascii=False).encode("utf-8"))
     _write_atomic(out / "tasks.jsonl", ("\n".join(task_lines) + "\n").encode("utf-8"))
     manifest = dict(settings, run=run, tasks_only=tasks_only, n_episodes=episodes, n_steps=n_steps,
-                    n_images=n_images, n_decidable=n_decidable, n_mistakes=n_mistakes, seeds=[seeds[0], seeds[-1]])
+                    n_images=n_images, n_decidable=n_decidable, n_mistakes=n_mistakes,
+                    **({"n_feedback": n_feedback} if n_feedback else {}), seeds=[seeds[0], seeds[-1]])
     _write_atomic(out / "manifest.json", json.dumps(manifest, indent=2).encode("utf-8"))
     if previous and previous != run and not tasks_only:
         shutil.rmtree(out / "images" / previous, ignore_errors=True)
-    return GenerationReport(out, episodes, n_steps, n_images, n_decidable, (seeds[0], seeds[-1]), split, n_mistakes)
+    return GenerationReport(
+        out, episodes, n_steps, n_images, n_decidable, (seeds[0], seeds[-1]), split, n_mistakes, n_feedback
+    )
 
 
 def _previous_run(out: Path) -> str | None:
