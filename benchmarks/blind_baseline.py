@@ -25,8 +25,9 @@ never learns whether an action ran: a rejected action just costs a step. It is p
 ``eval.history_actions``'s two conventions. Under ``attempted`` (svll's default: every action tried
 is in the history) the script's position is the history's length, so the script plays out whatever
 was rejected. Under ``executed`` its position is the number of its actions that ran, so it repeats a
-rejected one, as a greedy model does. Its SR under ``attempted`` is what a policy that never looks can
-reach in this world with that protocol: the ceiling a blind model trained on enough data approaches.
+rejected one, as a greedy model does. Its SR under ``attempted`` is what that protocol leaves open to a
+policy that never looks. The expert never probes like this, so a model trained on the expert's data
+does not learn it: the tables are what such a model can imitate.
 
     python benchmarks/blind_baseline.py [--train-episodes 2000] [--eval-episodes 400] [--perturb-rate 0.1]
 """
