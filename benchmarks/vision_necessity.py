@@ -3,7 +3,12 @@
 Both runs use the same generated training episodes, the same prompt (task + full history), the same
 model, steps and seed: the pipeline config's Direct Stage 2 recipe (``configs/demo.yaml`` by default:
 its model size, data settings, and Stage-2 freeze, prompt and training settings), or with
-``--recipe staged`` its Stage 1 then Stage 2 (the blind run's Stage 1 sees blank frames too). Only the pixels
+``--recipe staged`` its Stage 1 then Stage 2 (the blind run's Stage 1 sees blank frames too). The
+benchmark trains longer than the demo, on more episodes (:data:`BENCHMARK_DEFAULTS`: 16,000 Stage-2
+steps on 3,000 episodes, about 34 minutes an arm with the two side by side on two CPU cores): at the
+demo's 3,500 steps on 1,000 episodes (``data.train_episodes=1000 stage2.overrides.train.max_steps=3500``,
+9 minutes an arm) the real-frame model has not yet learnt to read the room views, and the ratio
+stays near 0.7. Only the pixels
 differ: the blind run sees one blank frame of the same size at every step (in training and in
 evaluation). Each is then evaluated closed-loop on the same 300 held-out test-split tasks (20–30 s
 a model; 80 episodes, the demo's, leave a ratio too noisy to judge: 0.56 on 80 and 0.73 on 300 for
@@ -13,9 +18,10 @@ only the executed ones). If history alone decided the next action, the two would
 target is ``SR(blank) <= 0.5 * SR(real)``. The last line prints the ratio.
 
 Closed-loop SR on 300 episodes moves by several points between runs, so each model is also scored
-teacher-forced on the expert steps of 150 val-split episodes (``--val-episodes``; 1,040 steps; a
-3,500-step arm spends 36 s outside training, this and the closed-loop scoring included): next-action accuracy overall, on the steps decidable from the frame, and
-by where the agent is: the entrance (the first step), a room view after ``Observe()``, a close-up.
+teacher-forced on the expert steps of 150 val-split episodes (``--val-episodes``; 1,040 steps; an
+arm spends about a minute outside training, data generation, this and the closed-loop scoring
+included): next-action accuracy overall, on the steps decidable from the frame, and by where the
+agent is: the entrance (the first step), a room view after ``Observe()``, a close-up.
 A model that reads the frames beats the blind one most where only the frame tells the answer.
 
     python benchmarks/vision_necessity.py [--config configs/demo.yaml] [--recipe direct|staged]
@@ -28,7 +34,8 @@ Pooling runs (different model seeds, say) into one ratio with a 95% interval, wi
 reads the ``real_results.json`` and ``blank_results.json`` in each DIR (an ``--out`` directory) and
 prints each run's SR, the pooled SRs and the pooled ratio with its interval (Katz's log method).
 
-KEY=VALUE pairs override the pipeline config, e.g. ``stage2.overrides.train.max_steps=600``.
+KEY=VALUE pairs override the pipeline config and :data:`BENCHMARK_DEFAULTS`, e.g.
+``stage2.overrides.train.max_steps=600``.
 ``--arms real`` (or ``blank``) trains one run only, so the two can run side by side on two cores in
 separate processes (the data is generated from the same seeds, so both see the same episodes).
 """
@@ -48,6 +55,10 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
 REPO = Path(__file__).resolve().parents[1]
+
+BENCHMARK_DEFAULTS: tuple[str, ...] = ("data.train_episodes=3000", "stage2.overrides.train.max_steps=16000")
+"""Overrides of the pipeline config applied before the command line's (which win): the training the
+target is judged at. Stage 2's steps are Direct Stage 2's too."""
 
 
 def main() -> None:
@@ -96,7 +107,7 @@ def main() -> None:
 
     root = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="svll_vision_"))
     root.mkdir(parents=True, exist_ok=True)
-    cfg = load_pipeline_config(args.config, [*args.overrides, f"output_dir={root / 'pipeline'}"])
+    cfg = load_pipeline_config(args.config, [*BENCHMARK_DEFAULTS, *args.overrides, f"output_dir={root / 'pipeline'}"])
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     stages = resolve_stage_configs(cfg, source=args.config)

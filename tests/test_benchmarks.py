@@ -37,11 +37,14 @@ def test_vision_necessity_runs_both_arms(tmp_path):
     out = subprocess.run(
         [sys.executable, str(REPO / "benchmarks" / "vision_necessity.py"), "--out", str(tmp_path),
          "--eval-episodes", "4", "--val-episodes", "2", "data.train_episodes=6",
-         "direct_stage2.overrides.train.max_steps=3", "direct_stage2.overrides.train.logging_steps=1"],
+         "stage2.overrides.train.max_steps=3", "direct_stage2.overrides.train.logging_steps=1"],
         capture_output=True, text=True, timeout=600,
     )
     assert out.returncode == 0, out.stderr[-3000:]
     assert "ratio_blank_over_real=" in out.stdout
+    # The command line's keys win over the benchmark's own defaults (3,000 episodes, 16,000 steps).
+    assert "stage2.overrides.train.max_steps=16000" in vision_necessity.BENCHMARK_DEFAULTS
+    assert "(3 steps x 8" in out.stdout and "data: 6 episodes" in out.stdout, out.stdout
     for arm in ("real", "blank"):
         metrics = json.loads((tmp_path / f"{arm}_results.json").read_text())
         assert metrics["SR"]["n"] == 4
