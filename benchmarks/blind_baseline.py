@@ -15,7 +15,7 @@ the history unchanged, so it is repeated, as a greedy model without feedback wou
 (every action tried is in the history, svll's default protocol: the table backs off from histories
 the expert never had) and ``retry`` (executed-only history, and after a failure the next-ranked
 action: this uses the environment's executability signal, which svll's prompts do not carry). A
-table is what a blind model trained on the expert's data can at best imitate.
+table is roughly what a blind model trained on the expert's data learns to imitate.
 
 A third blind policy needs no data: the ``script`` (:func:`probe_script`), an open-loop plan from the
 task alone that tries every plausible place in turn (``Observe()``, then at each place the object's
@@ -27,7 +27,7 @@ is in the history) the script's position is the history's length, so the script 
 was rejected. Under ``executed`` its position is the number of its actions that ran, so it repeats a
 rejected one, as a greedy model does. Its SR under ``attempted`` is what that protocol leaves open to a
 policy that never looks. The expert never probes like this, so a model trained on the expert's data
-does not learn it: the tables are what such a model can imitate.
+does not learn it: the tables are roughly what such a model imitates.
 
     python benchmarks/blind_baseline.py [--train-episodes 2000] [--eval-episodes 400] [--perturb-rate 0.1]
 """
