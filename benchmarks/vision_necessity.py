@@ -5,7 +5,7 @@ model, steps and seed: the pipeline config's Direct Stage 2 recipe (``configs/de
 its model size, data settings, and Stage-2 freeze, prompt and training settings), or with
 ``--recipe staged`` its Stage 1 then Stage 2 (the blind run's Stage 1 sees blank frames too). The
 benchmark trains longer than the demo, on more episodes (:data:`BENCHMARK_DEFAULTS`: 16,000 Stage-2
-steps on 3,000 episodes, about 34 minutes an arm with the two side by side on two CPU cores): at the
+steps on 3,000 episodes, about 35 minutes an arm with the two side by side on two CPU cores): at the
 demo's 3,500 steps on 1,000 episodes (``data.train_episodes=1000 stage2.overrides.train.max_steps=3500``,
 9 minutes an arm) the real-frame model has not yet learnt to read the room views, and the ratio
 stays near 0.7. Only the pixels

@@ -36,11 +36,11 @@ from typing import Any
 
 from svll.actions import parse_action_lenient
 from svll.atomic import atomic_open, atomic_write_json
-from svll.data.records import PreferencePair, Step, write_pairs
+from svll.data.records import HISTORY_ACTIONS, HistoryActions, PreferencePair, Step, write_pairs
 from svll.envs.base import Env, EnvTask, Oracle
 from svll.errors import SvllError
 from svll.eval.policies.base import Policy, PolicyInput
-from svll.eval.runner import DEFAULT_STEP_LIMITS, HISTORY_ACTIONS, run_episodes
+from svll.eval.runner import DEFAULT_STEP_LIMITS, run_episodes
 from svll.eval.violations import VIOLATIONS, classify_violation
 
 __all__ = ["INVALID_ACTION", "PrefsOptions", "PrefsResult", "build_preferences", "counterfactual_action"]
@@ -77,7 +77,7 @@ class PrefsOptions:
     batch_size: int = 16
     seed: int = 0
     progress: bool = True
-    history_actions: str = "attempted"
+    history_actions: HistoryActions = "attempted"
 
 
 @dataclass

@@ -36,8 +36,8 @@ from PIL import Image, ImageDraw
 
 from svll.actions import to_embodied_reasoner
 from svll.data.embodied_reasoner import FEEDBACK_TAG
-from svll.data.records import HISTORY_ACTIONS
-from svll.sim.episode import ExpertEpisode, SimError, make_instance, run_expert
+from svll.data.records import HISTORY_ACTIONS, HistoryActions
+from svll.sim.episode import ExpertEpisode, ExpertStep, SimError, make_instance, run_expert
 from svll.sim.render import encode_png, frame_size, load_font, render_views
 from svll.sim.splits import split_seeds
 from svll.sim.tasks import CATEGORIES
@@ -119,8 +119,14 @@ def _write_atomic(path: Path, data: bytes) -> None:
         raise
 
 
+def _feedback_turn(step: ExpertStep, mistake_history: str) -> bool:
+    """Whether ``step`` is answered by a ``<|feedback|>`` turn: a rejected deliberate mistake under the
+    executed convention (the reader then counts it as a failed action, in no step and no history)."""
+    return step.mistake and not step.result.executed and mistake_history == "executed"
+
+
 def episode_record(
-    episode: ExpertEpisode, image_paths: list[list[str]], *, mistake_history: str = "attempted"
+    episode: ExpertEpisode, image_paths: list[list[str]], *, mistake_history: HistoryActions = "attempted"
 ) -> dict[str, Any]:
     """The Embodied-Reasoner record of an expert episode.
 
@@ -156,7 +162,7 @@ def episode_record(
             # A rejected mistake is answered like any action (no <|feedback|> turn): it stays in the
             # history, as a policy's own rejected action does in closed loop; or, under the executed
             # convention, by a <|feedback|> turn that keeps it out of every history.
-            failed = FEEDBACK_TAG + " " if not last.executed and mistake_history == "executed" else ""
+            failed = FEEDBACK_TAG + " " if _feedback_turn(episode.steps[t - 1], mistake_history) else ""
             done = (f"{failed}Your previous \"{previous}\" could not be done: {last.feedback} You still see {what}."
                     if not last.executed else f"After executing your previous \"{previous}\", you get {what}.")
             text = (
@@ -170,7 +176,7 @@ def episode_record(
         messages.append({"role": "assistant", "content": f"{step.decision.thought} <DecisionMaking>{phrase}</DecisionMaking>"})
         previous = phrase
         before = episode.steps[t - 1].result.perturbation if t > 0 else None
-        if step.mistake and not step.result.executed and mistake_history == "executed":
+        if _feedback_turn(step, mistake_history):
             continue  # a failed action to the reader: it has no step, so no step_meta entry
         step_meta.append(
             {
@@ -228,7 +234,7 @@ def generate_dataset(
     categories: Sequence[str] = CATEGORIES,
     perturb_rate: float = 0.1,
     mistake_rate: float = 0.0,
-    mistake_history: str = "attempted",
+    mistake_history: HistoryActions = "attempted",
     tasks_only: bool = False,
     progress: bool = True,
 ) -> GenerationReport:
@@ -313,9 +319,7 @@ def generate_dataset(
                 paths.append(rels)
                 n_images += len(rels)
             records.append(episode_record(episode, paths, mistake_history=mistake_history))
-        feedback = sum(
-            st.mistake and not st.result.executed for st in episode.steps
-        ) if mistake_history == "executed" else 0
+        feedback = sum(_feedback_turn(st, mistake_history) for st in episode.steps)
         n_steps += len(episode.steps) - feedback
         n_decidable += sum(st.decision.decidable_from_frame for st in episode.steps if not st.mistake)
         n_mistakes += sum(st.mistake for st in episode.steps) - feedback
