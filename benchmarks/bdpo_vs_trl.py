@@ -274,7 +274,8 @@ def build_trl(cfg: Any, collator_mode: str) -> Any:
 
     pairs = load_pairs(cfg)
     # Stock trl: PEFT freezes the base (vision tower included) by requires_grad=False, nothing more.
-    model, processor = load_model_and_processor(cfg.model.name_or_path, dtype=cfg.model.dtype)
+    model, processor = load_model_and_processor(cfg.model.name_or_path, dtype=cfg.model.dtype,
+                                                attn_implementation=cfg.model.attn_implementation)
     lora = build_lora_config(model, r=cfg.lora.r, alpha=cfg.lora.alpha, dropout=cfg.lora.dropout,
                              target_modules=cfg.lora.target_modules)
     args = to_training_arguments(cfg, DPOConfig)
@@ -406,7 +407,9 @@ def alternate(pair: Any, rounds: int) -> tuple[dict[str, Any], dict[str, Any]]:
 
 
 def measure(model_dir: Path, work: Path, a: argparse.Namespace) -> dict[str, Any]:
-    """One setting: both trainers on the same model and data; their times, memory and losses."""
+    """One setting: both trainers on the same model and data; their times, memory and losses.
+
+    ``a.overrides`` (if any): config keys for both sides, after the benchmark's own (they win)."""
     per_round = -(-a.steps // a.rounds)
     ra = argparse.Namespace(**{**vars(a), "steps": per_round})
     n = a.batch * (a.warmup + per_round + 1)  # + the profiled step
@@ -414,7 +417,7 @@ def measure(model_dir: Path, work: Path, a: argparse.Namespace) -> dict[str, Any
     tag = f"{a.image_size}_{a.history}"
 
     def pair(first: str, r: int) -> dict[str, dict[str, Any]]:
-        cfg = stage3_config(model_dir, work / f"run_{tag}_{r}" / "svll", pairs, ra)
+        cfg = stage3_config(model_dir, work / f"run_{tag}_{r}" / "svll", pairs, ra, *getattr(a, "overrides", ()))
         builders = {"trl": lambda: build_trl(cfg, a.trl_collator), "svll": lambda: build_svll(cfg)}
         return run_pair(builders if first == "trl" else dict(reversed(list(builders.items()))), ra)
 

@@ -13,9 +13,26 @@ import argparse
 import os
 import tempfile
 import time
+from typing import Any
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+
+
+def timed_rollouts(policy: Any, factory: Any, tasks: list[Any], batch_size: int) -> tuple[list[Any], dict[str, float]]:
+    """Run ``tasks`` closed-loop with ``batch_size`` live episodes, as ``svll eval --batch-size`` does.
+
+    Returns:
+        The episodes, and ``{"episodes", "steps", "seconds", "episodes_per_s", "steps_per_s"}``.
+    """
+    from svll.eval.runner import run_episodes
+
+    start = time.perf_counter()
+    episodes = run_episodes(policy, factory, tasks, progress=False, batch_size=batch_size)
+    seconds = time.perf_counter() - start
+    steps = sum(e.steps for e in episodes)
+    return episodes, {"batch_size": batch_size, "episodes": len(episodes), "steps": steps, "seconds": seconds,
+                      "episodes_per_s": len(episodes) / seconds, "steps_per_s": steps / seconds}
 
 
 def main() -> None:
@@ -48,9 +65,8 @@ def main() -> None:
         timings = {}
         episodes = {}
         for mode, batch in (("batched", args.batch_size or len(setup.tasks)), ("one-at-a-time", 1)):
-            start = time.perf_counter()
-            episodes[mode] = run_episodes(policy, setup.factory, setup.tasks, progress=False, batch_size=batch)
-            timings[mode] = time.perf_counter() - start
+            episodes[mode], measured = timed_rollouts(policy, setup.factory, setup.tasks, batch)
+            timings[mode] = measured["seconds"]
     same = [e.to_dict() for e in episodes["batched"]] == [e.to_dict() for e in episodes["one-at-a-time"]]
     steps = sum(e.steps for e in episodes["batched"])
     device = policy.model.device

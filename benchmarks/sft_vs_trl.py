@@ -43,25 +43,28 @@ from bdpo_vs_trl import HISTORY_ACTIONS, REPO, alternate, make_images, run_pair,
 ER_SAMPLE = REPO / "tests" / "assets" / "er_sample" / "train.json"
 
 
-def make_steps(out: Path, n: int, image_size: int, history: int) -> Path:
-    """``n`` training steps (the shipped sample's, cycled) with distinct images and ``history`` actions."""
+def make_steps(out: Path, n: int, image_size: int, history: int, images_per_step: int = 1) -> Path:
+    """``n`` training steps (the shipped sample's, cycled) with ``images_per_step`` distinct images each
+    and ``history`` actions."""
     from svll.data.embodied_reasoner import read_embodied_reasoner
     from svll.data.records import write_steps
 
     base = read_embodied_reasoner(ER_SAMPLE).steps
-    images = make_images(out / "images", n, image_size)
+    k = images_per_step
+    images = make_images(out / "images", n * k, image_size)
     steps = []
     for i in range(n):
         s = base[i % len(base)]
         hist = [HISTORY_ACTIONS[(i + j) % len(HISTORY_ACTIONS)] for j in range(history)]
-        steps.append(replace(s, images=[images[i]], history=hist, thought=None, meta={}))
-    path = out / f"steps_{image_size}_{history}.jsonl"
+        steps.append(replace(s, images=images[i * k : (i + 1) * k], history=hist, thought=None, meta={}))
+    path = out / f"steps_{image_size}_{history}_{k}.jsonl"
     write_steps(steps, path)
     return path
 
 
 def stage2_config(model_dir: Path, out: Path, steps: Path, a: argparse.Namespace) -> Any:
-    """The svll Stage 2 config of the benchmark."""
+    """The svll Stage 2 config of the benchmark; ``a.overrides`` (if any) come last and win
+    (e.g. ``train.precision=bf16``, ``train.gradient_checkpointing=true``, ``model.dtype=bfloat16``)."""
     from svll.config import load_config
 
     px = a.image_size * a.image_size
@@ -73,7 +76,8 @@ def stage2_config(model_dir: Path, out: Path, steps: Path, a: argparse.Namespace
          f"model.max_pixels={px}", "prompt.history=full", "prompt.max_history=null",
          f"train.batch_size={a.batch}", f"train.max_steps={a.warmup + a.steps + 1}", "train.learning_rate=5e-4",
          "train.warmup_ratio=0.0", "train.lr_scheduler=constant", "train.logging_steps=1",
-         "train.save_steps=100000", "train.max_length=8192", "train.precision=fp32"],
+         "train.save_steps=100000", "train.max_length=8192", "train.precision=fp32",
+         *getattr(a, "overrides", ())],
         stage="stage2",
     )
 
@@ -92,8 +96,9 @@ def _steps_and_encoder(cfg: Any, processor: Any) -> tuple[list[Any], Any]:
     return steps, encoder
 
 
-def build_svll(cfg: Any) -> Any:
-    """svll's Stage 2 trainer, built as ``run_sft`` builds it (which also saves and evaluates after)."""
+def build_svll(cfg: Any, loaded: tuple[Any, Any] | None = None) -> Any:
+    """svll's Stage 2 trainer, built as ``run_sft`` builds it (which also saves and evaluates after);
+    ``loaded``: ``(model, processor)`` in memory instead of loading ``cfg.model.name_or_path``."""
     from transformers import set_seed
 
     from svll.modeling import freeze_vision_encoder, load_model_and_processor
@@ -103,7 +108,8 @@ def build_svll(cfg: Any) -> Any:
     from svll.trainers.common import records_dataset
 
     set_seed(cfg.seed)
-    model, processor = load_model_and_processor(cfg.model.name_or_path, dtype=cfg.model.dtype)
+    model, processor = loaded or load_model_and_processor(cfg.model.name_or_path, dtype=cfg.model.dtype,
+                                                          attn_implementation=cfg.model.attn_implementation)
     freeze_vision_encoder(model, train_merger=cfg.freeze.train_merger)
     steps, encoder = _steps_and_encoder(cfg, processor)
     args = to_training_arguments(cfg)
@@ -128,7 +134,8 @@ def build_trl(cfg: Any, collator_mode: str) -> Any:
     from svll.trainers.args import to_training_arguments
     from svll.trainers.common import images_kwargs, records_dataset
 
-    model, processor = load_model_and_processor(cfg.model.name_or_path, dtype=cfg.model.dtype)
+    model, processor = load_model_and_processor(cfg.model.name_or_path, dtype=cfg.model.dtype,
+                                                attn_implementation=cfg.model.attn_implementation)
     for name, p in model.named_parameters():
         if ".visual." in f".{name}" and ".merger." not in name:
             p.requires_grad_(False)
@@ -155,24 +162,42 @@ def build_trl(cfg: Any, collator_mode: str) -> Any:
                       processing_class=processor)
 
 
+def tokens_per_batch(cfg: Any) -> float:
+    """Mean tokens (image tokens included) of one batch of ``cfg``'s steps, as svll's encoder builds them."""
+    from svll.modeling import load_processor
+
+    steps, encoder = _steps_and_encoder(cfg, load_processor(cfg.model.name_or_path))
+    return cfg.train.batch_size * sum(encoder.encode(s).input_ids.numel() for s in steps) / len(steps)
+
+
 def measure(model_dir: Path, work: Path, a: argparse.Namespace) -> dict[str, Any]:
-    """One setting: both trainers on the same model and steps; their times, memory and losses."""
+    """One setting: both trainers on the same model and steps; their times, memory, losses and tokens/s.
+
+    ``a`` may also carry ``images_per_step`` (default 1) and ``overrides`` (config keys for both sides)."""
     per_round = -(-a.steps // a.rounds)
     ra = argparse.Namespace(**{**vars(a), "steps": per_round})
     n = a.batch * (a.warmup + per_round + 1)
-    steps = make_steps(work / "data", n, a.image_size, a.history)
+    k = getattr(a, "images_per_step", 1)
+    steps = make_steps(work / "data", n, a.image_size, a.history, k)
+    tokens: list[float] = []
 
     def pair(first: str, r: int) -> dict[str, dict[str, Any]]:
-        cfg = stage2_config(model_dir, work / f"run_{a.image_size}_{a.history}_{r}" / "svll", steps, ra)
+        cfg = stage2_config(model_dir, work / f"run_{a.image_size}_{a.history}_{k}_{r}" / "svll", steps, ra)
+        if not tokens:
+            tokens.append(tokens_per_batch(cfg))
         builders = {"trl": lambda: build_trl(cfg, a.trl_collator), "svll": lambda: build_svll(cfg)}
         return run_pair(builders if first == "trl" else dict(reversed(list(builders.items()))), ra)
 
     trl, svll = alternate(pair, a.rounds)
     m = min(len(trl["losses"]), len(svll["losses"]))
     diffs = [abs(x - y) for x, y in zip(trl["losses"][:m], svll["losses"][:m])]
+    for side in (trl, svll):
+        side["tokens_per_s"] = tokens[0] / side["step_s"]
     return {
         "image_size": a.image_size,
         "history": a.history,
+        "images_per_step": k,
+        "tokens_per_batch": tokens[0],
         "trl": trl,
         "svll": svll,
         "ratio_step_time": svll["step_s"] / trl["step_s"],

@@ -329,8 +329,13 @@ class Stage3Setup:
     pairs: list[PreferencePair]
 
 
-def build_stage3(cfg: Stage3Config, *, progress: bool = True) -> Stage3Setup:
-    """Resolve the config, read the pairs, load the model and build the trainer (nothing trained yet)."""
+def build_stage3(cfg: Stage3Config, *, progress: bool = True, loaded: tuple[Any, Any] | None = None) -> Stage3Setup:
+    """Resolve the config, read the pairs, load the model and build the trainer (nothing trained yet).
+
+    ``loaded``: ``(model, processor)`` already in memory (e.g. a randomly initialised model of a real
+    shape in the GPU check) instead of loading ``cfg.model.name_or_path``; the config must still name
+    a saved directory of the same model when the prompt format is read from it.
+    """
     # Config: the prompt format is the Stage-2 model's unless set here.
     history, max_history, system = resolve_history(cfg)
     cfg = cfg.model_copy(deep=True)
@@ -341,7 +346,7 @@ def build_stage3(cfg: Stage3Config, *, progress: bool = True) -> Stage3Setup:
 
     # Model: base frozen, LoRA on the language model's linear projections (trl wraps it, so the
     # reference is this same model with the adapter disabled, not a copy).
-    model, processor = load_model_and_processor(
+    model, processor = loaded or load_model_and_processor(
         cfg.model.name_or_path,
         dtype=cfg.model.dtype,
         trust_remote_code=cfg.model.trust_remote_code,
