@@ -80,8 +80,9 @@ class Settings:
     limits: tuple[tuple[str, float], ...]
 
 
-GPU = Settings("3b", 448, 2, 2, 5, ((1, 2), (8, 8), (32, 32)), 3,
-               (("setup", 60), ("stage2", 100), ("stage3", 90), ("rollouts", 60), ("fit_7b", 90), ("launchers", 80)))
+# The limits sum to the 8-minute budget; the setup saves ~7.5 GB, each launcher run loads and saves it again.
+GPU = Settings("3b", 448, 2, 2, 5, ((1, 1), (8, 8), (32, 32)), 3,
+               (("setup", 50), ("stage2", 100), ("stage3", 90), ("rollouts", 60), ("fit_7b", 90), ("launchers", 90)))
 TINY = Settings("tiny", 112, 2, 1, 2, ((1, 1), (8, 8), (32, 32)), 2,
                 (("setup", 60), ("stage2", 120), ("stage3", 120), ("rollouts", 90), ("fit_7b", 90), ("launchers", 120)))
 
@@ -535,7 +536,11 @@ def summary(name: str, d: dict[str, Any]) -> str:
 def table(parts: dict[str, dict[str, Any]]) -> str:
     lines = ["| part | status | numbers | s |", "|---|---|---|---|"]
     for name, d in parts.items():
-        lines.append(f"| {name} | {d.get('status')} | {summary(name, d)} | {d.get('seconds', '')} |")
+        try:
+            cell = summary(name, d)
+        except (KeyError, TypeError, ValueError, IndexError):  # a part cut off mid-way: its JSON has the rest
+            cell = "(incomplete; see the JSON)"
+        lines.append(f"| {name} | {d.get('status')} | {cell} | {d.get('seconds', '')} |")
     return "\n".join(lines)
 
 
