@@ -60,6 +60,7 @@ LORA16 = ("lora.r=16", "lora.alpha=32")
 # Two bf16 computations of the same loss (trl's fused LM head vs svll's target-only logits) agree to
 # about bf16's resolution, not fp32's.
 LOSS_RTOL_BF16 = 2e-2
+TINY_VOCAB = 4096
 MIB = float(1 << 20)
 GIB = float(1 << 30)
 
@@ -82,7 +83,7 @@ class Settings:
 
 # The limits sum to the 8-minute budget; the setup saves ~7.5 GB, each launcher run loads and saves it again.
 GPU = Settings("3b", 448, 2, 2, 5, ((1, 1), (8, 8), (32, 32)), 3,
-               (("setup", 50), ("stage2", 100), ("stage3", 90), ("rollouts", 60), ("fit_7b", 90), ("launchers", 90)))
+               (("setup", 70), ("stage2", 95), ("stage3", 85), ("rollouts", 60), ("fit_7b", 90), ("launchers", 80)))
 TINY = Settings("tiny", 112, 2, 1, 2, ((1, 1), (8, 8), (32, 32)), 2,
                 (("setup", 60), ("stage2", 120), ("stage3", 120), ("rollouts", 90), ("fit_7b", 90), ("launchers", 120)))
 
@@ -146,10 +147,15 @@ def part_setup(ctx: Context, emit: Callable[[dict[str, Any]], None]) -> dict[str
 
     t0 = time.perf_counter()
     if ctx.tiny:
-        from svll.modeling import save_tiny_model
+        from svll.modeling import build_tiny_model
 
-        save_tiny_model(ctx.model_dir, size="xs", seed=0)
-        desc = "svll tiny xs (random)"
+        # The tiny xs model with its embedding padded past the tokenizer (~1.1k ids), as the GPU mode's is
+        # to 151,936 rows; 4,096 here, since trl's LM head scores every position and a CPU pays for each row.
+        model, processor = build_tiny_model("xs", seed=0)
+        model.resize_token_embeddings(TINY_VOCAB, mean_resizing=False)
+        model.save_pretrained(ctx.model_dir)
+        processor.save_pretrained(ctx.model_dir)
+        desc = f"svll tiny xs (random, vocabulary padded to {model.config.text_config.vocab_size})"
     else:
         from shapes import save_shape_model
 
@@ -356,7 +362,9 @@ def part_fit_7b(ctx: Context, emit: Callable[[dict[str, Any]], None]) -> dict[st
     def stage3() -> Any:
         pairs = bdpo_vs_trl.make_pairs(ctx.work / "fit_pairs", batch * 2, img, 5, 3)
         ns = argparse.Namespace(image_size=img, history=5, batch=batch, steps=0, warmup=1, beta=0.1)
-        cfg = bdpo_vs_trl.stage3_config(proc_dir, ctx.work / "fit_stage3", pairs, ns, *BF16, *LORA16)
+        # The reference recomputed each step (no table): a step's memory at its largest, and no 16 GB weight hash.
+        cfg = bdpo_vs_trl.stage3_config(proc_dir, ctx.work / "fit_stage3", pairs, ns, *BF16, *LORA16,
+                                        "train.cache_ref_logps=false")
         return build_stage3(cfg, progress=False, loaded=model()).trainer
 
     def stage2() -> Any:
@@ -364,7 +372,7 @@ def part_fit_7b(ctx: Context, emit: Callable[[dict[str, Any]], None]) -> dict[st
         ns = argparse.Namespace(image_size=img, history=5, batch=batch, steps=0, warmup=1, overrides=list(BF16))
         return sft_vs_trl.build_svll(sft_vs_trl.stage2_config(proc_dir, ctx.work / "fit_stage2", data, ns), model())
 
-    for key, build in (("stage3", stage3), ("stage2", stage2)):
+    for key, build in (("stage2", stage2), ("stage3", stage3)):
         try:
             m = _measured_step(build)
         except Exception as exc:  # noqa: BLE001 - one stage's failure is reported, the other still runs
