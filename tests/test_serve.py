@@ -297,3 +297,53 @@ def test_image_round_trip_is_lossless():
     img.save(buf, format="JPEG")
     jpeg = "data:image/jpeg;base64," + base64.b64encode(buf.getvalue()).decode()
     assert decode_image(jpeg).size == (32, 24)
+
+
+@pytest.mark.slow
+def test_serve_under_load_and_abuse():
+    """Guarantee 3: 2,000 requests at concurrency 32 against ``svll serve`` (random policy, loopback), a
+    fifth of them malformed, oversized, stalled half-way or dropped mid-answer: every well-formed request
+    is answered, /health answers throughout, the server's RSS ends within 10% and its threads come back."""
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    import serve_load
+
+    r = serve_load.abuse("random", requests=2000, concurrency=32, share=0.2, request_timeout=2.0, max_request_mb=1.0)
+    assert r["alive"], r["server_stderr"][-2000:]
+    assert r["good_failures"] == [] and r["answered"] == r["good"] == 1600
+    assert r["clean"]["answered"] == r["clean"]["good"] == 2000  # the same load without abuse, side by side
+    assert r["outcomes"]["oversized"] == {"413": 100}
+    assert set(r["outcomes"]["malformed"]) <= {"400", "an error page without a status line"}
+    assert r["stalled_left_open"] == 0 and len(r["stalled_closed_after"]) == 100
+    assert max(r["stalled_closed_after"]) < 2.0 + 3.0  # dropped at the request timeout, not 60 s later
+    assert r["health_polls"] > 10 and r["health_failures"] == [] and r["health_max_ms"] < 2000
+    assert r["rss_after"] <= 1.10 * r["rss_before"], (r["rss_before"], r["rss_after"])
+    assert r["threads_after"] <= r["threads_before"] + 2  # no connection thread left behind
+    assert "Traceback" not in r["server_stderr"], r["server_stderr"][-3000:]
+
+
+def test_stalled_clients_get_dropped_and_the_connection_bound_holds():
+    import socket
+
+    service = PlannerService(Stub(), objects=("Fridge",), limits=ServeLimits(request_timeout_s=0.5, max_connections=2))
+    server = start_server(service)
+    try:
+        host, port = server.url.removeprefix("http://").split(":")
+        slow = [socket.create_connection((host, int(port)), timeout=5) for _ in range(2)]
+        slow[0].sendall(b"POST /v1/plan HTTP/1.1\r\nContent-Length: 100\r\n\r\n{\"task\": ")  # half a body
+        slow[1].sendall(b"POST /v1/plan HTTP/1.1\r\nContent-Le")  # half the headers
+        time.sleep(0.1)
+        third = socket.create_connection((host, int(port)), timeout=5)  # both slots are taken
+        assert b" 503 " in third.recv(4096)
+        third.close()
+        start = time.monotonic()
+        assert b" 408 " in slow[0].recv(4096)
+        slow[1].settimeout(5)
+        assert slow[1].recv(4096) == b""  # closed without an answer
+        assert time.monotonic() - start < 3
+        for s in slow:
+            s.close()
+        time.sleep(0.2)
+        status, health = _request(server.url, "GET", "/health")
+        assert status == 200 and health["connections"] == 1  # this request's own
+    finally:
+        server.close()

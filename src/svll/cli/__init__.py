@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from svll.cli.common import guarded, parse_args_with_overrides
+from svll.cli.common import Parser, guarded, parse_args_with_overrides
 from svll.cli.eval import add_eval_parsers
 from svll.cli.pipeline import add_pipeline_parser
 from svll.cli.prefs import add_prefs_parser
@@ -26,7 +26,7 @@ __all__ = ["build_parser", "main"]
 
 def build_parser() -> argparse.ArgumentParser:
     """The whole ``svll`` parser."""
-    parser = argparse.ArgumentParser(prog="svll", description="Staged Vision-Language Learning for embodied planners.")
+    parser = Parser(prog="svll", description="Staged Vision-Language Learning for embodied planners.")
     sub = parser.add_subparsers(dest="command", required=True)
     add_tool_parsers(sub)
     add_train_parser(sub)

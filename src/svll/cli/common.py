@@ -4,8 +4,13 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
+import os
 import sys
+import tempfile
+import typing
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, TypeVar
 
 from pydantic import BaseModel
@@ -13,11 +18,36 @@ from pydantic import BaseModel
 from svll.config.overrides import validate
 from svll.errors import SvllError
 
-__all__ = ["DEBUG", "add_field", "config_from_args", "guarded", "image_size", "leaf", "parse_args_with_overrides"]
+__all__ = [
+    "DEBUG",
+    "Parser",
+    "add_field",
+    "config_from_args",
+    "device",
+    "guarded",
+    "host",
+    "image_size",
+    "in_dir",
+    "integer",
+    "leaf",
+    "out_dir",
+    "out_file",
+    "parse_args_with_overrides",
+    "port",
+    "real",
+]
 
 M = TypeVar("M", bound=BaseModel)
 
-DEBUG = argparse.ArgumentParser(add_help=False)
+class Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose usage errors are one line (``svll eval: error: ...; see svll eval --help``),
+    exit status 2, like every other svll error; its subcommands' parsers are of this class too."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+DEBUG = Parser(add_help=False)
 """The parent parser of every leaf command: ``--debug`` (show tracebacks), defined once."""
 DEBUG.add_argument("--debug", action="store_true", help="show tracebacks")
 
@@ -50,11 +80,131 @@ def config_from_args(schema: type[M], args: argparse.Namespace, source: str, **v
 
 
 def image_size(text: str) -> int | tuple[int, int]:
-    """``112`` or ``448x252``."""
+    """``112`` or ``448x252`` (each side at least :data:`svll.sim.render.MIN_FRAME`)."""
+    from svll.sim.render import MIN_FRAME
+
     w, sep, h = text.lower().partition("x")
-    if w.isdigit() and (not sep or h.isdigit()):
+    if w.isdigit() and (not sep or h.isdigit()) and int(w) >= MIN_FRAME and (not sep or int(h) >= MIN_FRAME):
         return (int(w), int(h)) if sep else int(w)
-    raise argparse.ArgumentTypeError(f"expected PX or WxH (e.g. 112 or 448x252), got {text!r}")
+    raise argparse.ArgumentTypeError(f"expected PX or WxH of at least {MIN_FRAME} pixels a side (e.g. 112 or "
+                                     f"448x252), got {text!r}")
+
+
+def _typed(kind: type, name: str) -> Callable[[Callable[[str], Any]], Callable[[str], Any]]:
+    def mark(fn: Callable[[str], Any]) -> Callable[[str], Any]:
+        fn.kind = kind  # type: ignore[attr-defined] - what the value is (scripts/cli_sweep.py reads it)
+        fn.__name__ = name
+        return fn
+
+    return mark
+
+
+def integer(lo: int | None = None, hi: int | None = None) -> Callable[[str], int]:
+    """An argparse ``type``: an integer in ``[lo, hi]`` (either bound may be open)."""
+    span = f"an integer >= {lo}" if hi is None else f"an integer from {lo} to {hi}"
+
+    @_typed(int, "integer")
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {span}, got {text!r}") from None
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            raise argparse.ArgumentTypeError(f"expected {span}, got {text!r}")
+        return value
+
+    return parse
+
+
+def real(lo: float = 0.0, hi: float | None = None, *, above: bool = False) -> Callable[[str], float]:
+    """An argparse ``type``: a finite number ``>= lo`` (``> lo`` when ``above``) and ``<= hi``."""
+    span = f"a number {'>' if above else '>='} {lo:g}" + (f" and <= {hi:g}" if hi is not None else "")
+
+    @_typed(float, "number")
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {span}, got {text!r}") from None
+        if not math.isfinite(value) or value < lo or (above and value == lo) or (hi is not None and value > hi):
+            raise argparse.ArgumentTypeError(f"expected {span}, got {text!r}")
+        return value
+
+    return parse
+
+
+port = integer(0, 65535)
+"""An argparse ``type``: a TCP port, 0 (any free port) to 65535."""
+
+
+def host(text: str) -> str:
+    """An argparse ``type``: an address to bind, which must resolve (``127.0.0.1``, ``0.0.0.0``, ``localhost``)."""
+    import socket
+
+    if not text.strip():
+        raise argparse.ArgumentTypeError("expected an address such as 127.0.0.1 (loopback) or 0.0.0.0 (every interface)")
+    try:
+        socket.getaddrinfo(text, None)
+    except (OSError, UnicodeError) as exc:
+        raise argparse.ArgumentTypeError(f"cannot resolve {text!r}: {getattr(exc, 'strerror', None) or exc}") from None
+    return text
+
+
+def device(text: str) -> str:
+    """An argparse ``type``: a torch device name (``cpu``, ``cuda``, ``cuda:1``, ``mps``)."""
+    from svll.config.eval import check_device
+
+    try:
+        return check_device(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _writable_ancestor(path: Path, text: str) -> None:
+    """The nearest existing folder at or above ``path`` is a folder this process can create files in."""
+    ancestor = path
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise argparse.ArgumentTypeError(f"cannot write {text!r}: {str(ancestor)!r} is a file, not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(dir=ancestor, prefix=".svll-write-check-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise argparse.ArgumentTypeError(f"cannot write {text!r}: {exc.strerror or exc} in {str(ancestor)!r}") from None
+
+
+def out_file(text: str) -> str:
+    """An argparse ``type``: a file to write, checked before any work (not a folder; its folder writable)."""
+    path = Path(text).expanduser()
+    if not text.strip():
+        raise argparse.ArgumentTypeError("expected a file path, got ''")
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a folder; expected a file path")
+    _writable_ancestor(path.parent if str(path.parent) else Path("."), text)
+    return text
+
+
+def out_dir(text: str) -> str:
+    """An argparse ``type``: a folder to write into, checked before any work (not a file; writable)."""
+    path = Path(text).expanduser()
+    if not text.strip():
+        raise argparse.ArgumentTypeError("expected a folder path, got ''")
+    if path.exists() and not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a file; expected a folder")
+    _writable_ancestor(path, text)
+    return text
+
+
+def in_dir(text: str) -> str:
+    """An argparse ``type``: an existing folder."""
+    path = Path(text).expanduser()
+    if not path.exists():
+        raise argparse.ArgumentTypeError(f"no folder {text!r}")
+    if not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a file; expected a folder")
+    return text
 
 
 def parse_args_with_overrides(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:

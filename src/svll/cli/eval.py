@@ -6,7 +6,7 @@ import argparse
 import glob
 import sys
 
-from svll.cli.common import add_field, config_from_args, image_size, leaf
+from svll.cli.common import add_field, config_from_args, image_size, leaf, out_file
 from svll.config.eval import EVAL_PROTOCOLS, EvalConfig
 from svll.data.records import HISTORY_ACTIONS
 from svll.envs.base import OBSERVE_FRAMES
@@ -48,8 +48,8 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
     add_field(p, "--thor-controller", f)
     add_field(p, "--scenes", f)
     add_field(p, "--on-unsupported", f, choices=["raise", "skip"])
-    p.add_argument("--out", required=True, help="results JSON (written atomically)")
-    p.add_argument("--report", default=None, help="also write a Markdown report (and its PNG chart) of this run")
+    p.add_argument("--out", required=True, type=out_file, help="results JSON (written atomically)")
+    p.add_argument("--report", default=None, type=out_file, help="also write a Markdown report (and its PNG chart) of this run")
     add_field(p, "--label", f)
     add_field(p, "--batch-size", f, type=int)
     p.add_argument("--step-limit", dest="step_limits", type=_step_limit, action="append", default=[],
@@ -101,8 +101,8 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
     """``svll report results/*.json --out report.md [--chart report.png]``."""
     p = leaf(sub, "report", help="put evaluation results side by side (Table 1, chart, categories, violations)")
     p.add_argument("results", nargs="+", help="results JSON files (globs are expanded)")
-    p.add_argument("--out", required=True, help="Markdown report")
-    p.add_argument("--chart", default=None, help="PNG chart (default: the report's path with .png)")
+    p.add_argument("--out", required=True, type=out_file, help="Markdown report")
+    p.add_argument("--chart", default=None, type=out_file, help="PNG chart (default: the report's path with .png)")
     p.set_defaults(fn=run_report)
 
 
@@ -128,7 +128,7 @@ def _add_import_er(sub: argparse._SubParsersAction) -> None:
     p = leaf(sub, "import-er", help="Embodied-Reasoner's result.json files as an svll results file (for report)")
     p.add_argument("inputs", nargs="+",
                    help="result.json files, or folders holding */result.json (ER's ./data/<model>/ folder)")
-    p.add_argument("--out", required=True, help="results JSON (written atomically)")
+    p.add_argument("--out", required=True, type=out_file, help="results JSON (written atomically)")
     p.add_argument("--label", default=None, help="the run's row name in reports (default: the files' model)")
     p.add_argument("--on-error", default="raise", choices=["raise", "skip"],
                    help="bad files (and a second file of one identity): stop, or skip them (counted)")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from svll.cli.common import add_field, config_from_args, leaf
+from svll.cli.common import add_field, config_from_args, device, leaf, out_dir, real
 from svll.config.prefs import PrefsConfig
 from svll.data.records import HISTORY_ACTIONS
 
@@ -34,7 +34,7 @@ def add_prefs_parser(sub: argparse._SubParsersAction) -> None:
     add_field(p, "--split", f, type=_split, metavar="{train,val}")
     p.add_argument("--tasks", default=None, help="task specs JSONL instead of generated tasks")
     p.add_argument("--categories", nargs="+", default=None, help="keep only these task categories")
-    p.add_argument("--perturb-rate", type=float, default=None, help="sim: in-episode perturbation rate")
+    p.add_argument("--perturb-rate", type=real(0, 1), default=None, help="sim: in-episode perturbation rate")
     add_field(p, "--temperature", f, type=float)
     add_field(p, "--target-pairs", f, type=int)
     add_field(p, "--max-per-type", f, type=int)
@@ -44,8 +44,8 @@ def add_prefs_parser(sub: argparse._SubParsersAction) -> None:
     add_field(p, "--batch-size", f, type=int)
     add_field(p, "--chunk-episodes", f, type=int)
     add_field(p, "--history-actions", f, choices=list(HISTORY_ACTIONS))
-    p.add_argument("--out", required=True, help="output directory (pairs.jsonl, summary.json, images/)")
-    p.add_argument("--device", default=None, help="hf: cuda, cpu, ... (default: cuda when available)")
+    p.add_argument("--out", required=True, type=out_dir, help="output directory (pairs.jsonl, summary.json, images/)")
+    p.add_argument("--device", default=None, type=device, help="hf: cuda, cpu, ... (default: cuda when available)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(fn=run_prefs_build)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from svll.cli.common import image_size, leaf
+from svll.cli.common import image_size, in_dir, integer, leaf, out_dir, out_file, real
 from svll.data.records import HISTORY_ACTIONS
 from svll.errors import SvllError
 from svll.sim.tasks import CATEGORIES
@@ -96,8 +96,6 @@ def _sim_show(args: argparse.Namespace) -> int:
     from svll.sim.episode import make_instance, run_expert
     from svll.sim.generate import category_for_seed, contact_sheet
 
-    if args.scale < 1:
-        raise SvllError(f"--scale must be an integer >= 1, got {args.scale}")
     category = args.category or category_for_seed(args.seed)
     episode = run_expert(make_instance(args.seed, category), perturb_rate=args.perturb_rate,
                          mistake_rate=args.mistake_rate)
@@ -123,41 +121,41 @@ def add_tool_parsers(sub: argparse._SubParsersAction) -> None:
     """``svll model tiny``, ``svll data convert|validate``, ``svll sim generate|show``, ``svll export``."""
     model = sub.add_parser("model", help="model utilities").add_subparsers(dest="model_command", required=True)
     tiny = leaf(model, "tiny", help="build a tiny random Qwen2.5-VL and its offline processor")
-    tiny.add_argument("--out", required=True, help="directory to save_pretrained into")
+    tiny.add_argument("--out", required=True, type=out_dir, help="directory to save_pretrained into")
     tiny.add_argument("--size", default="xs", choices=["xs", "s", "m"], help="xs 0.3M, s 1.3M, m 4.9M parameters")
-    tiny.add_argument("--seed", type=int, default=0, help="weight-initialisation seed")
+    tiny.add_argument("--seed", type=integer(0), default=0, help="weight-initialisation seed")
     tiny.set_defaults(fn=_model_tiny)
 
     data = sub.add_parser("data", help="data utilities").add_subparsers(dest="data_command", required=True)
     conv = leaf(data, "convert", help="convert trajectories to step records (JSONL)")
     conv.add_argument("--format", required=True, choices=["embodied-reasoner"], help="input format")
     conv.add_argument("input", help="input file")
-    conv.add_argument("--out", required=True, help="output steps JSONL")
+    conv.add_argument("--out", required=True, type=out_file, help="output steps JSONL")
     conv.add_argument("--on-error", default="raise", choices=["raise", "skip"], help="bad records: stop or skip (counted)")
-    conv.add_argument("--image-root", default=None, help="root of relative image paths (default: the input's folder)")
+    conv.add_argument("--image-root", default=None, type=in_dir, help="root of relative image paths (default: the input's folder)")
     conv.set_defaults(fn=_data_convert)
 
     val = leaf(data, "validate", help="check every record and image of data files; report all problems")
     val.add_argument("files", nargs="+", help="Embodied-Reasoner .json, steps .jsonl or pairs .jsonl")
     val.add_argument("--format", default="auto", choices=["auto", "embodied-reasoner", "steps", "pairs"],
                      help="the files' format (auto: .json is Embodied-Reasoner, .jsonl is sniffed)")
-    val.add_argument("--image-root", default=None, help="root of relative image paths (default: each file's folder)")
-    val.add_argument("--max-image-pixels", type=int, default=4096 * 4096, help="refuse images larger than this")
+    val.add_argument("--image-root", default=None, type=in_dir, help="root of relative image paths (default: each file's folder)")
+    val.add_argument("--max-image-pixels", type=integer(1), default=4096 * 4096, help="refuse images larger than this")
     val.set_defaults(fn=_data_validate)
 
     sim = sub.add_parser("sim", help="the built-in household simulator").add_subparsers(dest="sim_command", required=True)
     gen = leaf(sim, "generate", help="expert episodes as Embodied-Reasoner training data + tasks.jsonl")
-    gen.add_argument("--episodes", type=int, required=True, help="number of episodes (one task seed each)")
-    gen.add_argument("--seed", type=int, default=0, help="first seed, as an offset inside --split")
+    gen.add_argument("--episodes", type=integer(1), required=True, help="number of episodes (one task seed each)")
+    gen.add_argument("--seed", type=integer(0), default=0, help="first seed, as an offset inside --split")
     gen.add_argument("--split", default="train", choices=["train", "val", "test"],
                      help="seed block: train 0-999999, val 1000000-1999999, test 2000000-2999999")
-    gen.add_argument("--out", required=True, help="output directory")
+    gen.add_argument("--out", required=True, type=out_dir, help="output directory")
     gen.add_argument("--image-size", type=image_size, default=112, help="frame size: PX (square) or WxH, e.g. 448x252")
     gen.add_argument("--categories", nargs="+", default=list(CATEGORIES), choices=list(CATEGORIES),
                      help="task categories; seed s gets categories[s %% len(categories)]")
-    gen.add_argument("--perturb-rate", type=float, default=0.1,
+    gen.add_argument("--perturb-rate", type=real(0, 1), default=0.1,
                      help="chance after each action that a door swings shut or an object is moved")
-    gen.add_argument("--mistake-rate", type=float, default=0.0,
+    gen.add_argument("--mistake-rate", type=real(0, 1), default=0.0,
                      help="recovery demonstrations: chance before each expert step of a deliberate mistake "
                           "(kept in later steps' history, never a training target)")
     gen.add_argument("--mistake-history", choices=list(HISTORY_ACTIONS), default=HISTORY_ACTIONS[0],
@@ -168,19 +166,19 @@ def add_tool_parsers(sub: argparse._SubParsersAction) -> None:
     gen.add_argument("--no-progress", action="store_true", help="no progress bar")
     gen.set_defaults(fn=_sim_generate)
     show = leaf(sim, "show", help="the expert's episode of one task as a contact sheet PNG")
-    show.add_argument("--seed", type=int, required=True, help="the task seed (absolute)")
+    show.add_argument("--seed", type=integer(0), required=True, help="the task seed (absolute)")
     show.add_argument("--category", default=None, choices=list(CATEGORIES),
                       help="task category (default: the one `sim generate` gives this seed)")
-    show.add_argument("--out", required=True, help="output PNG")
+    show.add_argument("--out", required=True, type=out_file, help="output PNG")
     show.add_argument("--image-size", type=image_size, default=112, help="frame size: PX or WxH")
-    show.add_argument("--scale", type=int, default=2, help="integer upscaling of each frame on the sheet")
-    show.add_argument("--perturb-rate", type=float, default=0.0, help="perturbation rate of the episode")
-    show.add_argument("--mistake-rate", type=float, default=0.0, help="deliberate-mistake rate of the episode")
+    show.add_argument("--scale", type=integer(1), default=2, help="integer upscaling of each frame on the sheet")
+    show.add_argument("--perturb-rate", type=real(0, 1), default=0.0, help="perturbation rate of the episode")
+    show.add_argument("--mistake-rate", type=real(0, 1), default=0.0, help="deliberate-mistake rate of the episode")
     show.add_argument("--labels", action="store_true", help="write type names on the frames")
     show.set_defaults(fn=_sim_show)
 
     export = leaf(sub, "export", help="export a trained model")
-    export.add_argument("--merge-lora", required=True, metavar="ADAPTER_DIR", help="a Stage 3 output directory")
-    export.add_argument("--out", required=True, help="where to save the merged model")
+    export.add_argument("--merge-lora", required=True, type=in_dir, metavar="ADAPTER_DIR", help="a Stage 3 output directory")
+    export.add_argument("--out", required=True, type=out_dir, help="where to save the merged model")
     export.set_defaults(fn=_export)
 

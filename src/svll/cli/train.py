@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from svll.cli.common import guarded, leaf, parse_args_with_overrides
+from svll.cli.common import Parser, guarded, leaf, parse_args_with_overrides
 
 __all__ = ["STAGES", "add_stage_arguments", "add_train_parser", "main", "run_stage_command"]
 
@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     from svll.progress import quiet_library_bars
 
     quiet_library_bars()
-    parser = argparse.ArgumentParser(prog="python -m svll.train", description=__doc__.split("\n\n")[0])
+    parser = Parser(prog="python -m svll.train", description=__doc__.split("\n\n")[0])
     add_stage_arguments(parser)
     args = parse_args_with_overrides(parser, argv)
     return guarded(run_stage_command, args)

@@ -4,6 +4,8 @@ environment and its tasks). :func:`svll.eval.evaluate` runs an :class:`EvalConfi
 
 from __future__ import annotations
 
+import re
+from pathlib import Path
 from typing import Literal, get_args
 
 from pydantic import Field, field_validator
@@ -12,7 +14,7 @@ from svll.config.overrides import Section
 from svll.data.records import HistoryActions
 from svll.envs.base import DEFAULT_OBSERVE_FRAMES, ObserveFrames
 
-__all__ = ["DEFAULT_PROTOCOL", "EVAL_PROTOCOLS", "EvalConfig", "EvalLoopConfig", "EvalProtocol"]
+__all__ = ["DEFAULT_PROTOCOL", "check_device", "EVAL_PROTOCOLS", "EvalConfig", "EvalLoopConfig", "EvalProtocol"]
 
 EvalProtocol = Literal["paper", "er"]
 """``paper``: svll's loop and the paper's SR (default); ``er``: Embodied-Reasoner's evaluator loop."""
@@ -21,6 +23,25 @@ EVAL_PROTOCOLS: tuple[str, ...] = get_args(EvalProtocol)
 """The :data:`EvalProtocol` values, the default first."""
 
 DEFAULT_PROTOCOL: EvalProtocol = "paper"
+
+_DEVICE = re.compile(r"(cpu|cuda|mps|xpu|meta)(:\d+)?")
+
+
+def check_device(value: str) -> str:
+    """``value`` if it names a torch device (``cpu``, ``cuda``, ``cuda:1``, ``mps``); else ValueError."""
+    if not isinstance(value, str) or not _DEVICE.fullmatch(value):
+        raise ValueError(f"expected a device such as cpu, cuda or cuda:1, got {value!r}")
+    return value
+
+
+def check_spec(value: str, what: str) -> str:
+    """``value`` if it reads ``file.py:name`` or ``module:name`` and a named file exists; else ValueError."""
+    target, sep, attr = value.rpartition(":")
+    if not sep or not target or not attr:
+        raise ValueError(f"expected file.py:{what} or module:{what}, got {value!r}")
+    if (target.endswith(".py") or "/" in target) and not Path(target).expanduser().is_file():
+        raise ValueError(f"no file {target!r}")
+    return value
 
 
 class EvalLoopConfig(Section):
@@ -49,6 +70,11 @@ class EvalLoopConfig(Section):
         "or one stitched image (left, back, right), as Embodied-Reasoner's evaluator shows it."
     )
     device: str | None = Field(None, description="hf: cuda, cpu, cuda:1, ... (null: cuda when available, else cpu).")
+
+    @field_validator("device")
+    @classmethod
+    def _device(cls, value: str | None) -> str | None:
+        return None if value is None else check_device(value)
 
     @field_validator("step_limits")
     @classmethod
@@ -112,3 +138,30 @@ class EvalConfig(EvalLoopConfig):
     timeout: float = Field(60.0, gt=0, description="openai: seconds per request.")
     retries: int = Field(4, ge=0, description="openai: retries per request (exponential backoff).")
     concurrency: int = Field(8, ge=1, description="openai: requests in flight at once.")
+
+    @field_validator("base_url")
+    @classmethod
+    def _url(cls, value: str) -> str:
+        if not value.startswith(("http://", "https://")) or any(c.isspace() for c in value):
+            raise ValueError(f"expected an http:// or https:// URL, got {value!r}")
+        return value
+
+    @field_validator("thor_controller")
+    @classmethod
+    def _controller(cls, value: str | None) -> str | None:
+        return None if value is None else check_spec(value, "factory")
+
+    @field_validator("thor_build", "agent_positions", "tasks")
+    @classmethod
+    def _existing(cls, value: str | None) -> str | None:
+        # checked whether or not the environment reads it: a mistyped path is never silently ignored
+        if value is not None and not Path(value).expanduser().exists():
+            raise ValueError(f"no such file or folder {value!r}")
+        return value
+
+    @field_validator("scenes")
+    @classmethod
+    def _folder(cls, value: str | None) -> str | None:
+        if value is not None and not Path(value).expanduser().is_dir():
+            raise ValueError(f"expected a folder of AI2-THOR metadata dumps, got {value!r}")
+        return value

@@ -124,16 +124,29 @@ def has_dotted(tree: dict[str, Any], dotted: str) -> bool:
 
 def format_errors(source: str, exc: ValidationError) -> str:
     """One ``SOURCE: key 'a.b': problem`` line per error of ``exc``."""
-    lines = []
+    problems: dict[tuple[Any, ...], list[str]] = {}
     for err in exc.errors():
-        key = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        loc = tuple(err["loc"])
         msg = err["msg"]
         if err["type"] == "extra_forbidden":
             msg = "unknown key (check its spelling)"
         elif err["type"] == "missing":
             msg = "required key is missing"
-        lines.append(f"{source}: key {key!r}: {msg}")
+        # A value that fits no member of a union gets one error per member, its loc ending in the member's
+        # type ('int', 'tuple[int, int]'): one key, one line, the members' messages joined.
+        member = len(loc) > 1 and isinstance(loc[-1], str) and _is_type_tag(loc[-1])
+        where = (loc[:-1], id(err.get("input"))) if member else (loc, None)
+        problems.setdefault(where, []).append(msg)
+    lines = []
+    for (loc, _), msgs in problems.items():
+        key = ".".join(str(p) for p in loc) or "(top level)"
+        lines.append(f"{source}: key {key!r}: {', or '.join(dict.fromkeys(msgs))}")
     return "\n".join(lines)
+
+
+def _is_type_tag(part: str) -> bool:
+    return "[" in part or part in {"int", "float", "str", "bool", "none", "list", "dict", "tuple"} or \
+        part.startswith(("function-", "literal"))
 
 
 def validate(cls: type[S], data: dict[str, Any], source: str) -> S:
@@ -152,9 +165,13 @@ def read_yaml(path: str | os.PathLike[str]) -> dict[str, Any]:
     try:
         data = yaml.safe_load(p.read_text(encoding="utf-8"))
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{p}: not valid YAML: {exc}") from exc
+        raise ConfigError(f"{p}: not valid YAML: {' '.join(str(exc).split())}") from exc
+    except UnicodeDecodeError:
+        raise ConfigError(f"{p}: not a YAML text file (it is not UTF-8 text)") from None
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read: {exc.strerror or exc}") from None
     if data is None:
-        data = {}
+        raise ConfigError(f"{p}: the file is empty; expected a YAML mapping of keys")
     if not isinstance(data, dict):
         raise ConfigError(f"{p}: the top level must be a mapping of keys, got {type(data).__name__}")
     return data

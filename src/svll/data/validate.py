@@ -224,4 +224,6 @@ def validate_file(
         _validate_jsonl(p, report, _parse_pair, max_image_pixels)
     else:
         raise DataError(f"unknown format {fmt!r} (embodied-reasoner, steps or pairs)", file=str(p))
+    if report.n_records == 0 and not report.errors:
+        raise DataError(f"no records: the file is empty (a {fmt} file expected)", file=str(p))
     return report

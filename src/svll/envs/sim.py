@@ -112,6 +112,8 @@ def read_sim_tasks(path: str | os.PathLike[str]) -> list[EnvTask]:
                 spec=spec,
             )
         )
+    if not tasks:
+        raise DataError("no tasks in the file (one JSON object a line expected)", file=str(path))
     return tasks
 
 

@@ -81,6 +81,8 @@ def read_tasks(path: str) -> list[EnvTask]:
             raise DataError("unknown key", file=str(p), record=i, field=unknown[0])
         tasks.append(EnvTask(d["task_id"], d["instruction"], d["category"], d.get("seed"), d.get("expert_length"),
                              dict(d.get("spec") or {})))
+    if not tasks:
+        raise DataError("no tasks in the file (one JSON object a line expected)", file=str(p))
     return tasks
 
 

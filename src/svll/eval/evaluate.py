@@ -29,6 +29,10 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True, pipeline_row: str | None
     from svll.eval.results import build_results
     from svll.eval.runner import DEFAULT_STEP_LIMITS, run_episodes
 
+    if cfg.agent_positions is not None:  # read now, whatever the environment: a bad file is never ignored
+        from svll.envs.thor import read_agent_positions
+
+        read_agent_positions(cfg.agent_positions)
     setup = build_env(cfg.env, EnvOptions(episodes=cfg.episodes, seed=cfg.seed, tasks_file=cfg.tasks,
                                           categories=cfg.categories, image_size=cfg.image_size,
                                           observe_frames=cfg.observe_frames, extra=_env_extra(cfg)))

@@ -94,8 +94,8 @@ def read_results(path: str | os.PathLike[str]) -> dict[str, Any]:
     p = Path(path)
     try:
         doc = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise DataError(f"cannot read results: {exc}", file=str(p)) from exc
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DataError(f"cannot read results: {exc}", file=str(p)) from None
     if not isinstance(doc, dict) or doc.get("schema") != SCHEMA:
         raise DataError(f"not an svll results file (schema {SCHEMA!r} expected)", file=str(p))
     for key in ("label", "n_episodes", "metrics", "violations", "per_category"):

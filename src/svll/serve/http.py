@@ -1,10 +1,18 @@
-"""The HTTP front of the planner service, on the standard library's ``ThreadingHTTPServer``."""
+"""The HTTP front of the planner service, on the standard library's ``ThreadingHTTPServer``.
+
+One thread a connection, at most ``limits.max_connections`` of them (past that: 503 and close); a
+client gets ``limits.request_timeout_s`` to send its request (408 for a body that does not arrive, a
+close for headers that do not) and an idle keep-alive connection is closed after as long; a client
+that disconnects before its answer costs a debug log line, not a traceback.
+"""
 
 from __future__ import annotations
 
 import json
 import logging
+import sys
 import threading
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -23,8 +31,9 @@ _GET = {"/health": "health", "/v1/models": "models"}
 class _Handler(BaseHTTPRequestHandler):
     protocol_version = "HTTP/1.1"
     server_version = "svll-serve"
-    timeout = 60  # seconds a client may take to send its request
+    timeout: float  # the socket timeout: limits.request_timeout_s, set on the subclass made per server
     service: PlannerService  # set on the subclass made per server
+    server: _Server
 
     def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the base class's name
         log.debug("%s %s", self.address_string(), format % args)
@@ -46,10 +55,32 @@ class _Handler(BaseHTTPRequestHandler):
     def _path(self) -> str:
         return self.path.split("?", 1)[0].rstrip("/") or "/"
 
+    def _read_body(self, length: int) -> bytes | None:
+        """The body, which must arrive within ``request_timeout_s`` in all (None: the client went away)."""
+        deadline = time.monotonic() + self.service.limits.request_timeout_s
+        chunks, left = [], length
+        try:
+            while left:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise TimeoutError
+                self.connection.settimeout(remaining)
+                chunk = self.rfile.read1(min(left, 1 << 16))
+                if not chunk:
+                    return None
+                chunks.append(chunk)
+                left -= len(chunk)
+        finally:
+            self.connection.settimeout(self.timeout)
+        return b"".join(chunks)
+
     def do_GET(self) -> None:  # noqa: N802 - http.server's name
         path = self._path()
         if path in _GET:
-            return self._send(200, getattr(self.service, _GET[path])())
+            body = getattr(self.service, _GET[path])()
+            if path == "/health":
+                body["connections"] = self.server.connections
+            return self._send(200, body)
         if path in _POST:
             return self._error(HTTPError(405, f"use POST for {path}"))
         self._error(HTTPError(404, f"no endpoint {path}; try POST /v1/plan, POST /v1/chat/completions, GET /health"))
@@ -71,7 +102,14 @@ class _Handler(BaseHTTPRequestHandler):
         limit = self.service.limits.max_request_bytes
         if length > limit:
             return self._error(HTTPError(413, f"the request body is larger than {limit} bytes"), close=True)
-        raw = self.rfile.read(length)
+        try:
+            raw = self._read_body(length)
+        except TimeoutError:
+            timeout = self.service.limits.request_timeout_s
+            return self._error(HTTPError(408, f"the request body did not arrive within {timeout:g} s"), close=True)
+        if raw is None:  # the client went away mid-body
+            self.close_connection = True
+            return None
         try:
             body = json.loads(raw.decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -79,12 +117,69 @@ class _Handler(BaseHTTPRequestHandler):
         if not isinstance(body, dict):
             return self._error(HTTPError(400, "the body must be a JSON object"))
         try:
-            self._send(200, getattr(self.service, _POST[path])(body))
+            answer = getattr(self.service, _POST[path])(body)
         except HTTPError as err:
-            self._error(err)
+            return self._error(err)
         except Exception as exc:  # noqa: BLE001 - one bad request must not stop the server
             log.exception("request failed")
-            self._error(HTTPError(500, f"{type(exc).__name__}: {exc}", "server_error"))
+            return self._error(HTTPError(500, f"{type(exc).__name__}: {exc}", "server_error"))
+        self._send(200, answer)  # a client gone by now is the server's handle_error's (a debug line)
+
+
+def _busy_answer() -> bytes:
+    body = json.dumps({"error": {"message": "the server is at its connection limit; retry later",
+                                 "type": "server_error", "code": 503}}).encode()
+    head = ("HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\n"
+            f"Content-Length: {len(body)}\r\nConnection: close\r\n\r\n")
+    return head.encode() + body
+
+
+class _Server(ThreadingHTTPServer):
+    """``ThreadingHTTPServer`` with a bound on connection threads and quiet client disconnects."""
+
+    daemon_threads = True
+    block_on_close = False  # closing does not wait for stalled clients (they time out on their own)
+    request_queue_size = 128  # the listen backlog (socketserver's 5 drops connections under a burst: 1 s retries)
+
+    def __init__(self, address: tuple[str, int], handler: type[_Handler], max_connections: int) -> None:
+        self._slots = threading.BoundedSemaphore(max_connections)
+        self._count_lock = threading.Lock()
+        self.connections = 0
+        super().__init__(address, handler)
+
+    def process_request(self, request: Any, client_address: Any) -> None:
+        if not self._slots.acquire(blocking=False):
+            try:
+                request.sendall(_busy_answer())
+            except OSError:
+                pass
+            self.shutdown_request(request)
+            return
+        with self._count_lock:
+            self.connections += 1
+        try:
+            super().process_request(request, client_address)
+        except BaseException:  # the thread did not start: give its slot back
+            self._release()
+            raise
+
+    def process_request_thread(self, request: Any, client_address: Any) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self._release()
+
+    def _release(self) -> None:
+        with self._count_lock:
+            self.connections -= 1
+        self._slots.release()
+
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        exc = sys.exc_info()[1]
+        if isinstance(exc, (ConnectionError, TimeoutError)):  # the client went away or stalled
+            log.debug("%s: %s", client_address, exc)
+            return
+        log.exception("a connection from %s failed", client_address)
 
 
 @dataclass
@@ -110,11 +205,10 @@ class RunningServer:
 
 
 def make_server(service: PlannerService, host: str = "127.0.0.1", port: int = 8000) -> ThreadingHTTPServer:
-    """An HTTP server for ``service`` (not started)."""
-    handler = type("Handler", (_Handler,), {"service": service})
-    httpd = ThreadingHTTPServer((host, port), handler)
-    httpd.daemon_threads = True
-    return httpd
+    """An HTTP server for ``service`` (not started), with ``service.limits``' timeout and connection bound."""
+    limits = service.limits
+    handler = type("Handler", (_Handler,), {"service": service, "timeout": limits.request_timeout_s})
+    return _Server((host, port), handler, limits.max_connections)
 
 
 def start_server(service: PlannerService, host: str = "127.0.0.1", port: int = 0) -> RunningServer:

@@ -29,6 +29,10 @@ class ServeLimits:
         max_image_pixels: one image's width x height, checked before it is decoded.
         max_task_chars: the task text.
         max_history: actions in the history.
+        request_timeout_s: how long a client may take to send a request (its headers: this long without a
+            byte; its body: this long in all) and how long an idle keep-alive connection stays open; a
+            client past it gets 408 and is disconnected.
+        max_connections: connections served at once (one thread each); more are answered 503 and closed.
     """
 
     max_request_bytes: int = 32 * MiB
@@ -37,6 +41,8 @@ class ServeLimits:
     max_image_pixels: int = 2048 * 2048
     max_task_chars: int = 4000
     max_history: int = 256
+    request_timeout_s: float = 10.0
+    max_connections: int = 256
 
 
 class HTTPError(Exception):
@@ -59,8 +65,14 @@ def object_set(spec: str | Sequence[str]) -> tuple[str, ...]:
 
         return SIM_TYPES
     elif Path(spec).is_file():
-        text = Path(spec).read_text(encoding="utf-8")
-        names = json.loads(text) if text.lstrip().startswith("[") else text.split()
+        try:
+            text = Path(spec).read_text(encoding="utf-8")
+            names = json.loads(text) if text.lstrip().startswith("[") else text.split()
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise SvllError(f"--objects: cannot read {spec!r} as object types (one a line or a JSON list): "
+                            f"{' '.join(str(exc).split())}") from None
+        if not isinstance(names, list):
+            raise SvllError(f"--objects: {spec!r} holds JSON that is not a list of types")
     else:
         names = [n.strip() for n in spec.split(",") if n.strip()]
     if not names or not all(isinstance(n, str) and n.isidentifier() for n in names):

@@ -477,14 +477,18 @@ def _label(draw: ImageDraw.ImageDraw, text: str, xy: tuple[int, int], size: int)
     draw.text((x, y), text, fill=(0, 0, 0), font=font)
 
 
+MIN_FRAME = 32
+"""The smallest frame side drawn, in pixels."""
+
+
 def frame_size(size: int | tuple[int, int]) -> tuple[int, int]:
     """``(width, height)`` from a square side or a pair."""
     if isinstance(size, int):
         w = h = size
     else:
         w, h = size
-    if w < 32 or h < 32:
-        raise ValueError(f"frames must be at least 32 x 32 pixels, got {w} x {h}")
+    if w < MIN_FRAME or h < MIN_FRAME:
+        raise ValueError(f"frames must be at least {MIN_FRAME} x {MIN_FRAME} pixels, got {w} x {h}")
     return int(w), int(h)
 
 
