@@ -39,6 +39,7 @@ __all__ = [
 
 M = TypeVar("M", bound=BaseModel)
 
+
 class Parser(argparse.ArgumentParser):
     """An ``ArgumentParser`` whose usage errors are one line (``svll eval: error: ...; see svll eval --help``),
     exit status 2, like every other svll error; its subcommands' parsers are of this class too."""
