@@ -188,3 +188,64 @@ def test_generic_task_file_errors_name_the_line(tmp_path):
     path.write_text('{"task_id": "a", "instruction": "x", "category": "search", "expert_length": 3}\n')
     [task] = read_tasks(str(path))
     assert task.expert_length == 3 and task.spec == {}
+
+
+# --- paired comparisons ---------------------------------------------------------------------------
+
+
+def test_mcnemar_exact_by_hand():
+    from svll.eval.metrics import mcnemar_exact
+
+    assert mcnemar_exact(0, 0) == 1.0  # no discordant pair: no evidence either way
+    assert mcnemar_exact(5, 0) == pytest.approx(2 / 2**5)  # 2 * C(5,0) / 2^5 = 0.0625
+    assert mcnemar_exact(6, 1) == pytest.approx(2 * (1 + 7) / 2**7)  # 0.125
+    assert mcnemar_exact(10, 2) == pytest.approx(2 * (1 + 12 + 66) / 2**12)  # 0.0386: significant at 5%
+    assert mcnemar_exact(2, 10) == mcnemar_exact(10, 2)  # two-sided
+    assert mcnemar_exact(3, 3) == 1.0  # 2 * 42/64 > 1 is capped
+    assert mcnemar_exact(40, 20) == pytest.approx(0.01353, abs=1e-4)  # a two-sided binomial test, n=60, k=20
+    with pytest.raises(ValueError):
+        mcnemar_exact(-1, 2)
+
+
+def test_paired_bootstrap_by_hand():
+    from svll.eval.metrics import paired_bootstrap
+
+    assert paired_bootstrap([0.5, 0.2], [0.5, 0.2]) == (0.0, 0.0, 0.0, 1.0)  # every resample is 0 = d
+    # Every pair differs by the same 0.25: the interval is that point, and no null resample is as extreme.
+    diff, low, high, p = paired_bootstrap([1.0, 0.75, 0.5], [0.75, 0.5, 0.25], resamples=99)
+    assert (diff, low, high) == pytest.approx((0.25, 0.25, 0.25)) and p == pytest.approx(1 / 100)
+    a, b = [1, 0, 1, 1, 0, 0.5, 1, 0.8], [0, 0, 1, 0, 0, 0.5, 0.2, 0.8]
+    diff, low, high, p = paired_bootstrap(a, b)
+    assert diff == pytest.approx(sum(x - y for x, y in zip(a, b)) / len(a)) and low <= diff <= high
+    assert paired_bootstrap(a, b) == (diff, low, high, p)  # seeded
+    back = paired_bootstrap(b, a)  # swapping the rows negates the difference and its interval, same p
+    assert back[0] == pytest.approx(-diff) and (back[1], back[2]) == pytest.approx((-high, -low)) and back[3] == p
+    assert 0 < p < 1
+    with pytest.raises(ValueError, match="same length"):
+        paired_bootstrap([1.0], [1.0, 0.0])
+
+
+def _task(task_id, success, steps=4, expert=2, seed=None):
+    return EpisodeResult(task_id=task_id, task="t", category="search", seed=seed, actions=["Observe()"] * steps,
+                         success=success, goal_satisfied=success, expert_steps=expert)
+
+
+def test_paired_comparison_matches_tasks_not_positions():
+    from svll.eval.metrics import paired_comparison
+
+    a = [_task("t1", True), _task("t2", True), _task("t3", False), _task("t4", True, steps=2), _task("t5", True)]
+    # b lists the tasks in another order, lacks t5 and has one task a did not play.
+    b = [_task("t4", False), _task("t3", True), _task("t1", True, steps=8), _task("t2", False), _task("t9", True)]
+    c = paired_comparison(a, b)
+    assert c["n"] == 4  # t1..t4
+    sr = c["SR"]
+    assert (sr["wins"], sr["losses"], sr["ties"]) == (2, 1, 1)  # t2, t4 won; t3 lost; t1 both
+    assert sr["a"] == pytest.approx(3 / 4) and sr["b"] == pytest.approx(2 / 4) and sr["diff"] == pytest.approx(0.25)
+    assert sr["p"] == pytest.approx(1.0)  # 2 * (1 + 3) / 8
+    # SPL terms: a = [2/4, 2/4, 0, 2/2], b = [2/8, 0, 2/4, 0]
+    spl = c["SPL"]
+    assert spl["a"] == pytest.approx(2.0 / 4) and spl["b"] == pytest.approx(0.75 / 4)
+    assert spl["diff"] == pytest.approx((2.0 - 0.75) / 4) and spl["ci95"][0] <= spl["diff"] <= spl["ci95"][1]
+    assert paired_comparison(a, [_task("x", True)]) is None
+    # The same task id under another seed is another task.
+    assert paired_comparison([_task("t1", True, seed=1)], [_task("t1", True, seed=2)]) is None

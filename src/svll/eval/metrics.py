@@ -25,6 +25,12 @@ correlated, so those intervals are narrower than an episode-level (cluster) inte
 a mean of values in ``[0, 1]`` with a spike at 0, so a t interval would be poor; the bootstrap is
 seeded, so the same episodes always give the same interval.
 
+**Paired comparisons** (:func:`paired_comparison`): two rows that played the same tasks (matched by
+task id and seed) are compared on the pairs, not by overlapping intervals. SR: McNemar's exact test
+(:func:`mcnemar_exact`), a two-sided binomial test on the discordant pairs (tasks one row solved and the
+other did not). SPL: a seeded paired bootstrap of the mean per-task difference (:func:`paired_bootstrap`),
+with its 95% percentile interval and a two-sided p-value.
+
 **Embodied-Reasoner's success** (``er_success``, for comparison with ER's "success"): ER's own
 ``metric()`` of the episode (:mod:`svll.eval.er_metric`) wherever the episode carries ``er_metrics``,
 which the runner records for every episode under both protocols. Only an episode without them (a
@@ -55,6 +61,8 @@ __all__ = [
     "METRICS",
     "Estimate",
     "bootstrap_mean_interval",
+    "mcnemar_exact",
+    "paired_bootstrap",
     "detect_loop",
     "er_key_action_success",
     "er_metrics_summary",
@@ -62,7 +70,9 @@ __all__ = [
     "key_actions_from_expert",
     "loop_rate",
     "ordered_categories",
+    "paired_comparison",
     "spl",
+    "spl_value",
     "success_rate",
     "summarize",
     "valid_action_rate",
@@ -141,6 +151,52 @@ def bootstrap_mean_interval(
     means = x[rng.integers(0, len(x), size=(resamples, len(x)))].mean(axis=1)
     low, high = np.quantile(means, [0.025, 0.975])
     return float(low), float(high)
+
+
+def mcnemar_exact(wins: int, losses: int) -> float:
+    """Two-sided exact McNemar p-value from the discordant pairs of two paired binary outcomes.
+
+    ``wins``: pairs where A succeeded and B failed; ``losses``: the reverse (pairs where both agree carry
+    no information). Under the null of equal success rates each discordant pair is a fair coin, so with
+    ``n = wins + losses`` and ``k = min(wins, losses)``: ``p = min(1, 2 * sum_{i<=k} C(n, i) / 2^n)``.
+    ``n = 0`` gives 1. Exact in integers (no normal approximation, no scipy).
+    """
+    if wins < 0 or losses < 0:
+        raise ValueError(f"expected counts >= 0, got wins={wins}, losses={losses}")
+    n, k = wins + losses, min(wins, losses)
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(k + 1))
+    return min(1.0, 2 * tail / 2**n)
+
+
+def paired_bootstrap(
+    a: Sequence[float], b: Sequence[float], *, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0
+) -> tuple[float, float, float, float]:
+    """Paired bootstrap of the mean difference ``mean(a_i - b_i)`` (the same units, e.g. tasks, in both).
+
+    Pairs are resampled together (seeded: the same values give the same result). The interval is the
+    95% percentile interval of the resampled mean differences ``d*``; the two-sided p-value is that of
+    the shifted (null) bootstrap distribution, ``(1 + #{|d* - d| >= |d|}) / (1 + resamples)``, so it is
+    never 0 and is 1 when ``d = 0``.
+
+    Returns:
+        ``(difference, low, high, p)``.
+    """
+    import numpy as np
+
+    if len(a) != len(b):
+        raise ValueError(f"paired values must have the same length, got {len(a)} and {len(b)}")
+    if len(a) == 0:
+        return 0.0, 0.0, 0.0, 1.0
+    d = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
+    mean = float(d.mean())
+    rng = np.random.default_rng(seed)
+    means = d[rng.integers(0, len(d), size=(resamples, len(d)))].mean(axis=1)
+    low, high = np.quantile(means, [0.025, 0.975])
+    # a tolerance, so that resamples equal to the mean up to rounding count as "as extreme" when d is 0
+    extreme = int(np.sum(np.abs(means - mean) >= abs(mean) - 1e-12))
+    return mean, float(low), float(high), (1 + extreme) / (1 + resamples)
 
 
 def _proportion(k: int, n: int, unit: str) -> Estimate:
@@ -228,11 +284,14 @@ def success_rate(episodes: Sequence[EpisodeResult]) -> Estimate:
     return _proportion(sum(e.success for e in episodes), len(episodes), "episodes")
 
 
+def spl_value(episode: EpisodeResult) -> float:
+    """One episode's SPL term ``S_i * l_i / max(p_i, l_i)``."""
+    return episode.expert_steps / max(episode.steps, episode.expert_steps, 1) if episode.success else 0.0
+
+
 def spl(episodes: Sequence[EpisodeResult]) -> Estimate:
     """SPL: ``mean_i S_i * l_i / max(p_i, l_i)``, with a seeded percentile-bootstrap interval."""
-    values = [
-        (e.expert_steps / max(e.steps, e.expert_steps, 1)) if e.success else 0.0 for e in episodes
-    ]
+    values = [spl_value(e) for e in episodes]
     low, high = bootstrap_mean_interval(values)
     return Estimate(sum(values) / len(values) if values else 0.0, low, high, len(values), "episodes", "bootstrap")
 
@@ -282,6 +341,46 @@ METRICS: dict[str, Callable[[Sequence[EpisodeResult]], Estimate]] = {
     "CVR": violation_rate,
 }
 """The five metrics by their table names, in the paper's column order."""
+
+
+def _pair_keys(episodes: Sequence[EpisodeResult]) -> list[tuple[str, int | None, int]]:
+    """``(task_id, seed, occurrence)`` per episode: the same task played twice in one run pairs in order."""
+    seen: Counter[tuple[str, int | None]] = Counter()
+    keys = []
+    for e in episodes:
+        seen[(e.task_id, e.seed)] += 1
+        keys.append((e.task_id, e.seed, seen[(e.task_id, e.seed)]))
+    return keys
+
+
+def paired_comparison(
+    a: Sequence[EpisodeResult], b: Sequence[EpisodeResult], *, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0
+) -> dict[str, Any] | None:
+    """Row A against row B on the tasks both played (matched by task id and seed): SR by McNemar's exact
+    test on the discordant pairs, SPL by a seeded paired bootstrap of the mean difference.
+
+    Returns:
+        ``None`` when the runs share no task, else ``{"n": pairs, "SR": {"a", "b", "diff", "wins", "losses",
+        "ties", "p", "test"}, "SPL": {"a", "b", "diff", "ci95", "p", "test", "resamples", "seed"}}``: values
+        are fractions, ``diff`` is A - B, ``wins`` the tasks A solved and B did not, ``losses`` the reverse.
+    """
+    by_key = dict(zip(_pair_keys(b), b))
+    pairs = [(ea, by_key[k]) for k, ea in zip(_pair_keys(a), a) if k in by_key]
+    if not pairs:
+        return None
+    n = len(pairs)
+    wins = sum(ea.success and not eb.success for ea, eb in pairs)
+    losses = sum(eb.success and not ea.success for ea, eb in pairs)
+    sr_a, sr_b = sum(ea.success for ea, _ in pairs) / n, sum(eb.success for _, eb in pairs) / n
+    spl_a, spl_b = [spl_value(ea) for ea, _ in pairs], [spl_value(eb) for _, eb in pairs]
+    diff, low, high, p = paired_bootstrap(spl_a, spl_b, resamples=resamples, seed=seed)
+    return {
+        "n": n,
+        "SR": {"a": sr_a, "b": sr_b, "diff": sr_a - sr_b, "wins": wins, "losses": losses, "ties": n - wins - losses,
+               "p": mcnemar_exact(wins, losses), "test": "mcnemar-exact"},
+        "SPL": {"a": sum(spl_a) / n, "b": sum(spl_b) / n, "diff": diff, "ci95": [low, high], "p": p,
+                "test": "paired-bootstrap", "resamples": resamples, "seed": seed},
+    }
 
 
 def violation_counts(episodes: Sequence[EpisodeResult]) -> dict[str, int]:
