@@ -155,8 +155,15 @@ class PipelineConfig(Section):
     output_dir: str = Field(description="The run directory every step writes into.")
     threads: int | None = Field(
         None, ge=1,
-        description="torch CPU threads for every step (null: torch's default, one per core; 1 is steadier on a "
-        "shared CPU, where a busy core stalls every multi-threaded op).",
+        description="torch CPU threads of each process running steps (null: torch's default, one per core, or "
+        "with jobs above 1 the cores shared out among the jobs; 1 is steadier on a shared CPU, where a busy core "
+        "stalls every multi-threaded op).",
+    )
+    jobs: int | None = Field(
+        None, ge=1,
+        description="Steps run side by side, each in a worker process of its own, when their inputs are ready "
+        "(Direct Stage 2 beside Stage 1 -> Stage 2, the evaluation rows); null: the number of CPU cores; 1: one "
+        "after the other in one process. Results are the same either way.",
     )
     model: PipelineModel = Field(
         default_factory=PipelineModel, description="The base model: a tiny random one, or a hub id or directory."

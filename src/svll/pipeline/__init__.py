@@ -1,43 +1,64 @@
 """The SVLL recipe end to end, resumable (``svll pipeline``).
 
-- :mod:`svll.pipeline.steps`: the step engine (run layout, fingerprints, markers, resume).
+- :mod:`svll.pipeline.steps`: the step engine (run layout, fingerprints, markers, resume, the DAG).
+- :mod:`svll.pipeline.jobs`, :mod:`svll.pipeline.worker`: steps side by side in worker processes (``jobs``).
 - :mod:`svll.pipeline.recipe`: the SVLL steps (data, base, the stages, preferences, evaluation rows) and
   :func:`run_pipeline`.
 - :mod:`svll.pipeline.report`: ``report.md`` and its charts.
 - The config: :mod:`svll.config.pipeline` (:class:`PipelineConfig`, re-exported here).
+
+Names are loaded on first access, so a worker process (which imports :mod:`svll.pipeline.worker`) pays
+for torch only when its steps need it.
 """
 
-from svll.config.pipeline import ROWS, PipelineConfig, Row
-from svll.pipeline.recipe import (
-    STEPS,
-    Pipeline,
-    config_warnings,
-    load_pipeline_config,
-    mistake_history,
-    prefs_history,
-    resolve_stage_configs,
-    run_pipeline,
-)
-from svll.pipeline.report import findings, write_pipeline_report
-from svll.pipeline.steps import (
-    LATER_DEFAULTS,
-    PipelineResult,
-    PipelineStep,
-    RunLayout,
-    StepOutcome,
-    fingerprint,
-)
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from svll.config.pipeline import ROWS, PipelineConfig, Row
+    from svll.pipeline.recipe import (
+        STEPS,
+        Pipeline,
+        config_warnings,
+        load_pipeline_config,
+        mistake_history,
+        prefs_history,
+        resolve_stage_configs,
+        run_pipeline,
+    )
+    from svll.pipeline.report import findings, write_pipeline_report
+    from svll.pipeline.steps import (
+        LATER_DEFAULTS,
+        PipelineResult,
+        PipelineStep,
+        RunLayout,
+        StepError,
+        StepOutcome,
+        fingerprint,
+    )
+
+_LAZY: dict[str, str] = {
+    **dict.fromkeys(("ROWS", "PipelineConfig", "Row"), "svll.config.pipeline"),
+    **dict.fromkeys(("STEPS", "Pipeline", "config_warnings", "load_pipeline_config", "mistake_history",
+                     "prefs_history", "resolve_stage_configs", "run_pipeline"), "svll.pipeline.recipe"),
+    **dict.fromkeys(("findings", "write_pipeline_report"), "svll.pipeline.report"),
+    **dict.fromkeys(("LATER_DEFAULTS", "PipelineResult", "PipelineStep", "RunLayout", "StepError", "StepOutcome",
+                     "fingerprint"), "svll.pipeline.steps"),
+}
 
 __all__ = [
     "LATER_DEFAULTS",
-    "ROWS",
-    "STEPS",
     "Pipeline",
     "PipelineConfig",
     "PipelineResult",
     "PipelineStep",
+    "ROWS",
     "Row",
     "RunLayout",
+    "STEPS",
+    "StepError",
     "StepOutcome",
     "config_warnings",
     "findings",
@@ -49,3 +70,15 @@ __all__ = [
     "run_pipeline",
     "write_pipeline_report",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'svll.pipeline' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

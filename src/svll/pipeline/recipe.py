@@ -13,6 +13,12 @@ Steps, in order, all writing into one run directory (``output_dir``)::
     eval_<row>   closed-loop evaluation on data/test/tasks.jsonl   -> eval/<row>.json
     report       Table 1, chart, categories, violations, loss curves, preference summary -> report.md
 
+Each step names the steps it reads (its ``deps``: a DAG). With ``jobs`` above 1 (default: one per CPU
+core) the steps whose inputs are ready run side by side, each in a worker process with ``threads`` torch
+threads (:mod:`svll.pipeline.jobs`): Direct Stage 2 beside Stage 1 -> Stage 2, the reference rows
+beside the training, the evaluation rows beside each other; ``jobs: 1`` runs them one after the other
+in this process, in the order above. The results are the same.
+
 Each finished step writes ``steps/<step>.done.json``: its fingerprint — a hash of the step's resolved
 config and of the run ids of the steps it reads — its run id, timing and a summary. A rerun skips a
 step whose marker's fingerprint matches (and whose outputs exist); a step whose config changed is
@@ -47,7 +53,7 @@ from svll.config.overrides import expand_dotted, has_dotted, merge, read_yaml, s
 from svll.config.pipeline import ROWS, STEPS, PipelineConfig, Row, read_pipeline_config
 from svll.config.stages import STAGE_CONFIGS, StageConfig
 from svll.errors import ConfigError, SvllError
-from svll.pipeline.steps import PipelineResult, PipelineStep, RunLayout, StepRunner
+from svll.pipeline.steps import PipelineResult, PipelineStep, RunLayout, StepRunner, WorkerSpec
 from svll.sim.views import OBSERVE_ORDER
 
 __all__ = [
@@ -56,6 +62,8 @@ __all__ = [
     "PipelineConfig",
     "PipelineResult",
     "load_pipeline_config",
+    "pipeline_jobs",
+    "pipeline_worker",
     "resolve_stage_configs",
     "run_pipeline",
 ]
@@ -136,7 +144,7 @@ class Pipeline(StepRunner):
 
     def __init__(self, cfg: PipelineConfig, *, progress: bool = True, echo: Callable[[str], None] = print,
                  command: str | None = None) -> None:
-        super().__init__(RunLayout(Path(cfg.output_dir)), [], echo)
+        super().__init__(RunLayout(Path(cfg.output_dir)), [], echo, jobs=pipeline_jobs(cfg), threads=cfg.threads)
         self.cfg = cfg
         self.progress = progress
         self.command = command
@@ -211,6 +219,11 @@ class Pipeline(StepRunner):
         return f"hf:{path}"
 
     # -- running ----------------------------------------------------------------------------------
+
+    def worker_spec(self) -> WorkerSpec:
+        """A worker rebuilds this pipeline from its config (:func:`pipeline_worker`)."""
+        payload = {"config": self.cfg.model_dump(mode="json"), "progress": self.progress, "command": self.command}
+        return WorkerSpec("svll.pipeline.recipe:pipeline_worker", payload, self.worker_threads())
 
     def run(self, from_step: str | None = None) -> PipelineResult:
         """Run every step not already done with the same fingerprint; ``from_step`` forces a restart there."""
@@ -328,6 +341,19 @@ class Pipeline(StepRunner):
         return {"report": str(path), "line": str(path)}
 
 
+def pipeline_jobs(cfg: PipelineConfig) -> int:
+    """Steps side by side at most: ``jobs``, or the number of CPU cores when unset."""
+    return cfg.jobs if cfg.jobs is not None else max(1, os.cpu_count() or 1)
+
+
+def pipeline_worker(payload: dict[str, Any]) -> Pipeline:
+    """The pipeline a worker process runs steps of (:class:`~svll.pipeline.steps.WorkerSpec`'s factory):
+    the same config, so the same steps; what the steps print goes to stdout, relayed by the scheduler."""
+    cfg = PipelineConfig.model_validate(payload["config"])
+    return Pipeline(cfg, progress=bool(payload["progress"]), echo=lambda line: print(line, flush=True),
+                    command=payload.get("command"))
+
+
 def mistake_history(cfg: PipelineConfig) -> str:
     """Where the training data's rejected mistakes go: ``data.mistake_history``, else ``eval.history_actions``."""
     return cfg.data.mistake_history or cfg.eval.history_actions
@@ -379,7 +405,9 @@ def run_pipeline(cfg: PipelineConfig, *, from_step: str | None = None, progress:
         cfg: a validated config (:func:`load_pipeline_config`).
         from_step: force a restart at this step (one of :data:`STEPS`, or ``eval``).
         progress: progress bars inside the steps (the per-step lines are always printed).
-        echo: where the per-step lines go (also appended to ``output_dir/pipeline.log``).
+        echo: where the per-step lines go (also appended to ``output_dir/pipeline.log``); with ``jobs`` above
+            1, what the steps print comes from their workers to stdout and stderr, a line at a time, each
+            prefixed with its step (``[stage2] ...``).
         command: the command line, quoted in the report.
 
     Returns:
@@ -388,14 +416,4 @@ def run_pipeline(cfg: PipelineConfig, *, from_step: str | None = None, progress:
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
     for warning in config_warnings(cfg):
         echo(f"svll pipeline: warning: {warning}")
-    pipeline = Pipeline(cfg, progress=progress, echo=echo, command=command)
-    if cfg.threads is None:
-        return pipeline.run(from_step)
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(cfg.threads)
-    try:
-        return pipeline.run(from_step)
-    finally:
-        torch.set_num_threads(before)
+    return Pipeline(cfg, progress=progress, echo=echo, command=command).run(from_step)

@@ -7,6 +7,11 @@ whose config changed is redone from an empty output directory, and since its new
 id, everything that read its output is redone too. A step that died before its marker
 (``steps/<step>.started.json`` only) is redone; a resumable step (a training stage) whose started
 marker has the same fingerprint and which left a checkpoint resumes from it.
+
+Steps form a DAG: each names the steps whose outputs it reads (``deps``, all earlier in the list).
+With ``jobs`` above 1 (and a runner that says how a worker rebuilds it, :meth:`StepRunner.worker_spec`)
+the steps whose inputs are ready run side by side, each in a worker process (:mod:`svll.pipeline.jobs`);
+this process keeps the markers, fingerprints and the log exactly as in a sequential run.
 """
 
 from __future__ import annotations
@@ -14,15 +19,19 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import json
+import os
 import shutil
+import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from svll.atomic import atomic_write_json
+from svll.errors import SvllError
 
 __all__ = [
     "LATER_DEFAULTS",
@@ -31,8 +40,10 @@ __all__ = [
     "PipelineResult",
     "PipelineStep",
     "RunLayout",
+    "StepError",
     "StepOutcome",
     "StepRunner",
+    "WorkerSpec",
     "duration",
     "fingerprint",
     "read_json",
@@ -76,7 +87,8 @@ class PipelineStep:
 
     Attributes:
         name: one of :data:`STEPS`.
-        deps: the steps whose outputs it reads.
+        deps: the steps whose outputs it reads (each earlier in the list): the edges of the DAG that decides
+            which steps may run side by side, and whose run ids the fingerprint covers.
         config: the JSON-able resolved config its fingerprint covers.
         run: does the work; gets ``resume`` (a training stage resuming from its checkpoint) and returns
             a JSON-able summary for the marker.
@@ -140,14 +152,43 @@ def _has_checkpoint(out: Path) -> bool:
     return out.is_dir() and any(p.is_dir() for p in out.glob("checkpoint-*"))
 
 
+class StepError(SvllError):
+    """A step failed on bad input (a config, a record, a missing file): the message names the step.
+
+    Attributes:
+        step: the step's name.
+    """
+
+    def __init__(self, step: str, message: str) -> None:
+        self.step = step
+        super().__init__(f"step {step}: {message}")
+
+
+@dataclass(frozen=True)
+class WorkerSpec:
+    """How a worker process rebuilds a :class:`StepRunner` to run its steps (:mod:`svll.pipeline.worker`).
+
+    Attributes:
+        factory: ``"module:function"``; the function takes ``payload`` and returns the runner.
+        payload: JSON-able arguments of the factory (e.g. the pipeline's config).
+        threads: torch CPU threads in each worker (``None``: torch's default).
+    """
+
+    factory: str
+    payload: dict[str, Any]
+    threads: int | None = None
+
+
 @dataclass
 class StepOutcome:
-    """What happened to a step in this run: ``ran``, ``resumed`` or ``skipped``; seconds of its (last) run."""
+    """What happened to a step in this run: ``ran``, ``resumed`` or ``skipped``; seconds of its (last) run;
+    the run id its marker holds."""
 
     name: str
     status: str
     seconds: float
     summary: dict[str, Any] = field(default_factory=dict)
+    run_id: str = ""
 
 
 @dataclass
@@ -171,23 +212,55 @@ class StepRunner:
     Attributes:
         layout: the run directory.
         steps: the steps, in order (each reads only steps before it).
+        jobs: steps run side by side at most (1: one after the other, in this process, in list order).
+        threads: torch CPU threads per process running steps (``None``: torch's default; with ``jobs``
+            above 1, the cores shared out among the workers).
     """
 
-    def __init__(self, layout: RunLayout, steps: list[PipelineStep], echo: Callable[[str], None] = print) -> None:
+    def __init__(self, layout: RunLayout, steps: list[PipelineStep], echo: Callable[[str], None] = print, *,
+                 jobs: int = 1, threads: int | None = None) -> None:
+        if jobs < 1:
+            raise ValueError(f"jobs must be >= 1, got {jobs}")
         self.layout = layout
         self.steps = steps
+        self.jobs = jobs
+        self.threads = threads
         self._echo = echo
+        self.output_lock = threading.Lock()
+        """Held while a whole line is written (this process's lines and the workers' relayed ones)."""
 
     def echo(self, line: str) -> None:
-        self._echo(line)
-        log = self.layout.root / LOG_FILENAME
-        log.parent.mkdir(parents=True, exist_ok=True)
-        stamp = _dt.datetime.now().isoformat(timespec="seconds")
-        with open(log, "a", encoding="utf-8") as f:
-            f.write(f"{stamp} {line}\n")
+        with self.output_lock:
+            self._echo(line)
+            log = self.layout.root / LOG_FILENAME
+            log.parent.mkdir(parents=True, exist_ok=True)
+            stamp = _dt.datetime.now().isoformat(timespec="seconds")
+            with open(log, "a", encoding="utf-8") as f:
+                f.write(f"{stamp} {line}\n")
+
+    def worker_spec(self) -> WorkerSpec | None:
+        """How a worker process rebuilds this runner; ``None`` (the default): steps run in this process only."""
+        return None
+
+    def check_dag(self) -> None:
+        """Names are distinct and every step reads only steps before it (so the list order is a valid
+        sequential order and the dependencies have no cycle)."""
+        seen: set[str] = set()
+        for step in self.steps:
+            if step.name in seen:
+                raise ValueError(f"step {step.name!r} is listed twice")
+            later = [d for d in step.deps if d not in seen]
+            if later:
+                raise ValueError(f"step {step.name!r} reads {later}, which are not steps before it")
+            seen.add(step.name)
 
     def run_steps(self, from_step: str | None = None) -> PipelineResult:
-        """Run every step not already done with the same fingerprint; ``from_step`` drops its marker and every later one's."""
+        """Run every step not already done with the same fingerprint; ``from_step`` drops its marker and every later one's.
+
+        With ``jobs`` above 1 and two or more steps to run, steps whose inputs are ready run side by side in
+        worker processes, the earlier in the list first; otherwise one after the other in this process.
+        """
+        self.check_dag()
         names = [s.name for s in self.steps]
         start = time.perf_counter()
         root = self.layout.root
@@ -197,28 +270,78 @@ class StepRunner:
                 self.layout.marker(name).unlink(missing_ok=True)
         plan = self.plan()
         todo = [n for n, status in plan.items() if status != "skip"]
+        spec = self.worker_spec() if self.jobs > 1 and len(todo) > 1 else None
         self.echo(f"svll pipeline: {root} ({len(names)} steps: {len(names) - len(todo)} done before, "
-                  f"{len(todo)} to run{', from ' + from_step if from_step else ''})")
-        outcomes: list[StepOutcome] = []
-        run_ids: dict[str, str] = {}
-        width = max(len(n) for n in names)
-        for i, step in enumerate(self.steps, 1):
-            tag = f"[{i:>2}/{len(self.steps)}] {step.name:<{width}}"
-            inputs = {dep: run_ids[dep] for dep in step.deps}
-            fp = fingerprint(step.name, step.config, inputs)
-            marker = read_json(self.layout.marker(step.name))
-            if marker and marker.get("fingerprint") == fp and all(p.exists() for p in step.check):
-                run_ids[step.name] = marker["run_id"]
-                outcomes.append(StepOutcome(step.name, "skipped", float(marker.get("seconds", 0.0)),
-                                            marker.get("summary", {})))
-                self.echo(f"{tag} done before ({float(marker.get('seconds', 0.0)):.1f}s then), skipped")
-                continue
-            outcome, run_ids[step.name] = self._run_step(step, fp, inputs, tag)
-            outcomes.append(outcome)
+                  f"{len(todo)} to run{', from ' + from_step if from_step else ''}"
+                  f"{f'; {self.jobs} jobs' if spec is not None else ''})")
+        if spec is not None:
+            from svll.pipeline.jobs import run_parallel
+
+            outcomes = run_parallel(self, spec)
+        else:
+            with self._torch_threads():
+                outcomes = self._run_sequential()
         seconds = time.perf_counter() - start
         report = root / "report.md"
         self.echo(f"svll pipeline: finished in {duration(seconds)}; report: {report}")
         return PipelineResult(root, report, outcomes, seconds)
+
+    def tag(self, step: PipelineStep) -> str:
+        """``[ 4/17] stage1       ``: the step's place in the list and its name, padded."""
+        names = [s.name for s in self.steps]
+        width = max(len(n) for n in names)
+        return f"[{names.index(step.name) + 1:>2}/{len(names)}] {step.name:<{width}}"
+
+    def done_before(self, step: PipelineStep, fp: str) -> StepOutcome | None:
+        """The outcome ``skipped`` when the step's marker has fingerprint ``fp`` and its outputs exist (and
+        says so on the log), else ``None``."""
+        marker = read_json(self.layout.marker(step.name))
+        if not (marker and marker.get("fingerprint") == fp and all(p.exists() for p in step.check)):
+            return None
+        seconds = float(marker.get("seconds", 0.0))
+        self.echo(f"{self.tag(step)} done before ({seconds:.1f}s then), skipped")
+        return StepOutcome(step.name, "skipped", seconds, marker.get("summary", {}), run_id=marker["run_id"])
+
+    def _run_sequential(self) -> list[StepOutcome]:
+        outcomes: list[StepOutcome] = []
+        run_ids: dict[str, str] = {}
+        for step in self.steps:
+            inputs = {dep: run_ids[dep] for dep in step.deps}
+            fp = fingerprint(step.name, step.config, inputs)
+            outcome = self.done_before(step, fp)
+            if outcome is None:
+                resume = self.begin_step(step, fp)
+                t0 = time.perf_counter()
+                try:
+                    summary = step.run(resume)
+                except SvllError as exc:
+                    self.echo(f"{self.tag(step)} failed: {exc}")
+                    raise StepError(step.name, str(exc)) from exc
+                outcome = self.finish_step(step, fp, inputs, resume, summary, time.perf_counter() - t0)
+            run_ids[step.name] = outcome.run_id
+            outcomes.append(outcome)
+        return outcomes
+
+    @contextmanager
+    def _torch_threads(self) -> Iterator[None]:
+        """``threads`` torch CPU threads in this process while the steps run (restored after)."""
+        if self.threads is None:
+            yield
+            return
+        import torch
+
+        before = torch.get_num_threads()
+        torch.set_num_threads(self.threads)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(before)
+
+    def worker_threads(self) -> int | None:
+        """torch threads of each worker process: ``threads``, or the cores shared out among ``jobs`` when unset."""
+        if self.threads is not None:
+            return self.threads
+        return max(1, (os.cpu_count() or 1) // self.jobs)
 
     def plan(self) -> dict[str, str]:
         """Per step: ``skip`` (done, same fingerprint), ``resume`` (a checkpoint of the same config) or ``run``."""
@@ -241,28 +364,30 @@ class StepRunner:
         return bool(step.resumable and started and started.get("fingerprint") == fp
                     and _has_checkpoint(step.outputs[0]))
 
-    def _run_step(self, step: PipelineStep, fp: str, inputs: dict[str, str], tag: str) -> tuple[StepOutcome, str]:
-        """Run one step from an empty output directory (or from its checkpoint); returns it and its new run id."""
+    def begin_step(self, step: PipelineStep, fp: str) -> bool:
+        """Before a step runs: its old marker and (unless it resumes) its outputs go, its started marker is
+        written. Returns whether it resumes from its checkpoint."""
         done = self.layout.marker(step.name)
-        started = self.layout.marker(step.name, "started")
         resume = self._can_resume(step, fp)
         done.unlink(missing_ok=True)
         if not resume:
             for path in step.outputs:
                 _remove(path)
-        self.echo(f"{tag} {'resuming from its checkpoint' if resume else 'running'} ...")
-        atomic_write_json(started, {"step": step.name, "fingerprint": fp,
-                                    "started": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")})
-        t0 = time.perf_counter()
-        summary = step.run(resume)
-        seconds = time.perf_counter() - t0
+        self.echo(f"{self.tag(step)} {'resuming from its checkpoint' if resume else 'running'} ...")
+        atomic_write_json(self.layout.marker(step.name, "started"), {
+            "step": step.name, "fingerprint": fp,
+            "started": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")})
+        return resume
+
+    def finish_step(self, step: PipelineStep, fp: str, inputs: dict[str, str], resume: bool,
+                    summary: dict[str, Any], seconds: float) -> StepOutcome:
+        """After a step ran: its done marker (a new run id), the started marker gone, the line on the log."""
         run_id = uuid.uuid4().hex
-        atomic_write_json(done, {
+        atomic_write_json(self.layout.marker(step.name), {
             "step": step.name, "fingerprint": fp, "run_id": run_id, "inputs": inputs, "config": step.config,
             "seconds": round(seconds, 3), "resumed": resume,
             "finished": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"), "summary": summary,
         })
-        started.unlink(missing_ok=True)
-        self.echo(f"{tag} finished in {duration(seconds)}" + (f": {summary['line']}" if summary.get("line") else ""))
-        return StepOutcome(step.name, "resumed" if resume else "ran", seconds, summary), run_id
-
+        self.layout.marker(step.name, "started").unlink(missing_ok=True)
+        self.echo(f"{self.tag(step)} finished in {duration(seconds)}" + (f": {summary['line']}" if summary.get("line") else ""))
+        return StepOutcome(step.name, "resumed" if resume else "ran", seconds, summary, run_id=run_id)
