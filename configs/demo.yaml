@@ -8,10 +8,12 @@
 # Direct Stage 2 recipe: 0.59 -> 0.67 next-action accuracy from 4,000 to 8,000 steps), so Stage 2 gets
 # most of the 20 minutes: Stage 1 1,500 steps, Stage 2 and Direct Stage 2 3,500 each (the CPU's speed
 # varies: a run with 2,500 / 4,000 / 4,000 took 21 min with the install). Measured: README "Measured".
+# jobs (unset: one per core) runs the steps whose inputs are ready side by side, one process each with
+# `threads` torch threads: Direct Stage 2 beside Stage 1 -> Stage 2, the evaluation rows beside each other.
 # Every value is a knob: override any key as key=value, e.g.
 #   svll pipeline --config configs/demo.yaml stage2.overrides.train.max_steps=1000 eval.episodes=100
 output_dir: runs/demo
-threads: 1                 # torch CPU threads: 1 is steadier on a shared CPU (null: one per core)
+threads: 1                 # torch CPU threads per process: 1 is steadier on a shared CPU (null: one per core)
 model:
   size: xs                 # ~0.3M parameters: small models with many steps win on a CPU
   seed: 0
@@ -49,7 +51,9 @@ stage3:
   overrides:
     train: {max_steps: 100, batch_size: 8, learning_rate: 1.0e-3, logging_steps: 5, save_steps: 50, save_total_limit: 1}
 eval:
-  episodes: 80             # test-split seeds 2,000,000..2,000,079, never trained on
+  episodes: 200            # test-split seeds 2,000,000..2,000,199, never trained on; 200 tasks give SR
+                           # intervals of at most about +-7 points (80: +-11), and rows are compared on the same
+                           # tasks (McNemar's test, a paired bootstrap): the report's paired comparisons
   seed: 0
   batch_size: 16
   temperature: 0.0

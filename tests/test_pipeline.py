@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -33,6 +34,7 @@ MINI = [
     "stage2.overrides.train.save_steps=1",
     "stage3.overrides.train.max_steps=2", "stage3.overrides.train.logging_steps=1",
     "stage1.overrides.data.eval_fraction=0", "stage2.overrides.data.eval_fraction=0", "threads=1",
+    "jobs=1",  # one process, as fast as it gets for steps this small (test_two_jobs_give_the_same_results: 2)
 ]
 
 
@@ -152,8 +154,14 @@ def test_miniature_pipeline_report_has_every_row_and_column(mini_run) -> None:
     for column in ("SR (%) ↑", "SPL (%) ↑", "VAR (%) ↑", "LR (%) ↓", "CVR (%) ↓"):
         assert column in report
     for section in ("## Findings", "### Table 1: all tasks", "### search", "### composite", "### Violations",
-                    "## Training", "## Preference pairs", "counterf.", "## Steps"):
+                    "## Training", "## Preference pairs", "counterf.", "## Steps", "## Paired comparisons",
+                    "| SVLL-Stage 2 vs Direct Stage 2 | 4 |", "The stages by SR: "):
         assert section in report, section
+    comparisons = json.loads((out / "comparisons.json").read_text())
+    assert [(c["a"], c["b"]) for c in comparisons["comparisons"]] == [
+        ("stage2", "direct_stage2"), ("stage3", "stage2"), ("stage2", "stage1"), ("stage2", "stage2_blank"),
+        ("stage2", "base")]
+    assert all(c["n"] == 4 and 0 <= c["SR"]["p"] <= 1 for c in comparisons["comparisons"])
     assert "Stage 3 (LoRA + Bias-DPO)" in report  # the Stage 3 vs Stage 2 verdict, whichever way it goes
     history_expert = json.loads((out / "eval" / "expert_history.json").read_text())
     assert history_expert["policy"] == "expert:history"
@@ -174,6 +182,38 @@ def test_rerun_skips_finished_steps(mini_run) -> None:
     assert {p.name: p.read_text() for p in (out / "steps").glob("*.done.json")} == markers
     assert f"{len(STEPS)} done before, 0 to run" in lines[0]
     assert again.seconds < 10
+
+
+def _comparable(out: Path) -> dict[str, object]:
+    """What a run produced, less its timings, dates and its own directory's name."""
+    def text(path: Path) -> str:
+        return path.read_text(encoding="utf-8").replace(str(out), "RUN")
+
+    evals = {}
+    for path in sorted((out / "eval").glob("*.json")):
+        doc = json.loads(text(path))
+        doc.pop("created")
+        doc["config"].pop("seconds")
+        evals[path.stem] = doc
+    report = text(out / "report.md").split("## Steps")[0]  # the step times' table is the last section
+    report = re.sub(r"\| (\d+\.\ds|\d+m\d\ds) \|$", "| time |", report, flags=re.M)  # the training table's
+    summaries = {p.name: json.loads(text(p))["summary"] for p in sorted((out / "steps").glob("*.done.json"))}
+    losses = {n: json.loads(text(out / n / "train_report.json"))["losses"]
+              for n in ("stage1", "stage2", "direct_stage2", "stage3")}
+    return {"eval": evals, "report": report, "summaries": summaries, "losses": losses,
+            "pairs": text(out / "prefs" / "pairs.jsonl")}
+
+
+@pytest.mark.slow  # workers start torch afresh: for steps this small, a minute on a busy 2-core machine
+def test_two_jobs_give_the_same_results(mini_run, tmp_path) -> None:
+    out, _, _ = mini_run
+    lines: list[str] = []
+    parallel = _run(_mini(tmp_path / "run", "jobs=2"), lines)
+    assert _status(parallel) == {name: "ran" for name in STEPS} and "; 2 jobs)" in lines[0]
+    a, b = _comparable(out), _comparable(tmp_path / "run")
+    for key in a:
+        assert a[key] == b[key], key
+    assert "| time |" in a["report"]  # the timings were masked, not the table dropped
 
 
 @pytest.mark.slow

@@ -20,7 +20,7 @@ from svll.eval.metrics import METRICS, ordered_categories
 from svll.eval.results import has_paper_metrics
 from svll.eval.violations import VIOLATION_TYPES
 
-__all__ = ["render_chart", "render_markdown", "write_report"]
+__all__ = ["format_p", "paired_table", "render_chart", "render_markdown", "write_report"]
 
 HIGHER_IS_BETTER = {"SR": True, "SPL": True, "VAR": True, "LR": False, "CVR": False}
 ER_METRIC_NAMES = ("success", "efficiency", "completeness")
@@ -129,6 +129,26 @@ def render_markdown(runs: Sequence[dict[str, Any]], *, chart: str | None = None)
         out += _violation_table(paper)
     out.append("")
     return "\n".join(out)
+
+
+def format_p(p: float) -> str:
+    """A p-value to two significant digits (``0.0039``, ``0.12``, ``1``), ``<0.001`` below that."""
+    return "<0.001" if p < 0.001 else f"{p:.2g}"
+
+
+def paired_table(comparisons: Sequence[dict[str, Any]]) -> list[str]:
+    """Markdown rows of paired comparisons (:func:`svll.eval.metrics.paired_comparison`, each with ``label_a`` and
+    ``label_b``): tasks both played, tasks won and lost by A, ΔSR with McNemar's exact p, ΔSPL with its paired
+    bootstrap 95% interval and p. Differences are A - B in percentage points."""
+    out = ["| A vs B | tasks | A won / lost | SR A vs B (%) | ΔSR (points) | McNemar p | ΔSPL (points) [95%] | bootstrap p |",
+           "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for c in comparisons:
+        sr, spl = c["SR"], c["SPL"]
+        low, high = spl["ci95"]
+        out.append(f"| {c['label_a']} vs {c['label_b']} | {c['n']} | {sr['wins']} / {sr['losses']} | "
+                   f"{100 * sr['a']:.1f} vs {100 * sr['b']:.1f} | {100 * sr['diff']:+.1f} | {format_p(sr['p'])} | "
+                   f"{100 * spl['diff']:+.1f} [{100 * low:+.1f}, {100 * high:+.1f}] | {format_p(spl['p'])} |")
+    return out
 
 
 def _violation_table(rows: Sequence[tuple[str, dict[str, Any]]]) -> list[str]:

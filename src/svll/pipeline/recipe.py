@@ -11,7 +11,8 @@ Steps, in order, all writing into one run directory (``output_dir``)::
     prefs        Stage-2 rollouts (temperature sampling, train split) -> prefs/ (pairs.jsonl, summary.json)
     stage3       LoRA + Bias-DPO on those pairs (from stage2)      -> stage3/
     eval_<row>   closed-loop evaluation on data/test/tasks.jsonl   -> eval/<row>.json
-    report       Table 1, chart, categories, violations, loss curves, preference summary -> report.md
+    report       findings, paired comparisons, Table 1, chart, categories, violations, loss curves,
+                 preference summary                            -> report.md, comparisons.json
 
 Each step names the steps it reads (its ``deps``: a DAG). With ``jobs`` above 1 (default: one per CPU
 core) the steps whose inputs are ready run side by side, each in a worker process with ``threads`` torch
@@ -53,6 +54,7 @@ from svll.config.overrides import expand_dotted, has_dotted, merge, read_yaml, s
 from svll.config.pipeline import ROWS, STEPS, PipelineConfig, Row, read_pipeline_config
 from svll.config.stages import STAGE_CONFIGS, StageConfig
 from svll.errors import ConfigError, SvllError
+from svll.pipeline.report import COMPARISONS_FILENAME
 from svll.pipeline.steps import PipelineResult, PipelineStep, RunLayout, StepRunner, WorkerSpec
 from svll.sim.views import OBSERVE_ORDER
 
@@ -208,7 +210,8 @@ class Pipeline(StepRunner):
         steps = [s for s in all_steps if s.name in needed]
         report_deps = tuple(s.name for s in steps)
         steps.append(PipelineStep("report", report_deps, {"rows": self.rows}, self._run_report,
-                          (lay.root / "report.md", lay.root / "report.png", lay.root / "loss_curves.png"),
+                          (lay.root / "report.md", lay.root / "report.png", lay.root / "loss_curves.png",
+                           lay.root / COMPARISONS_FILENAME),
                           (lay.root / "report.md",)))
         return steps
 

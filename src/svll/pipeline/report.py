@@ -1,4 +1,11 @@
-"""The pipeline's ``report.md``: findings, Table 1 and the rest, training, preferences, steps; loss curves."""
+"""The pipeline's ``report.md``: findings, paired comparisons, Table 1 and the rest, training, preferences,
+steps; loss curves; ``comparisons.json``.
+
+Rows play the same held-out tasks, so two rows are compared on the pairs (:func:`paired_comparisons`):
+McNemar's exact test for SR, a seeded paired bootstrap for SPL (:func:`svll.eval.metrics.paired_comparison`),
+significant at :data:`ALPHA`. The findings state each key comparison's verdict and the ordering of the
+stages as it came (:func:`stage_ordering`). Results without episodes fall back to comparing 95% intervals.
+"""
 
 from __future__ import annotations
 
@@ -6,8 +13,11 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
-from svll.atomic import atomic_open, atomic_write_text
+from svll.atomic import atomic_open, atomic_write_json, atomic_write_text
 from svll.config.pipeline import ROWS, PipelineConfig
+from svll.eval.episode_result import EpisodeResult
+from svll.eval.metrics import BOOTSTRAP_RESAMPLES, paired_comparison
+from svll.eval.report import format_p, paired_table
 from svll.pipeline.steps import PipelineStep, RunLayout, duration, read_json
 
 
@@ -22,11 +32,97 @@ class PipelineView(Protocol):
     rows: Sequence[str]
     steps: Sequence[PipelineStep]
 
-__all__ = ["findings", "write_pipeline_report"]
+__all__ = ["ALPHA", "COMPARISONS", "COMPARISONS_FILENAME", "findings", "paired_comparisons", "stage_ordering",
+           "write_pipeline_report"]
+
+ALPHA = 0.05
+"""Significance level of the paired tests (each test on its own; no correction for several comparisons)."""
+
+COMPARISONS: tuple[tuple[str, str], ...] = (
+    ("stage2", "direct_stage2"), ("stage3", "stage2"), ("stage2", "stage1"), ("stage2", "stage2_blank"),
+    ("stage2", "base"),
+)
+"""The key comparisons (row A, row B) of the report's paired table, where both rows ran."""
+
+ORDERED_ROWS: tuple[str, ...] = ("base", "stage1", "stage2", "direct_stage2", "stage3")
+"""The rows whose ordering the report states (the stages and the base they start from)."""
+
+COMPARISONS_FILENAME = "comparisons.json"
 
 
 _STAGE_LABELS = {"stage1": "SVLL-Stage 1", "stage2": "SVLL-Stage 2", "direct_stage2": "Direct Stage 2",
                  "stage3": "SVLL-Stage 3"}
+
+
+def _episodes(runs: dict[str, dict[str, Any]]) -> dict[str, list[EpisodeResult]]:
+    return {k: [EpisodeResult.from_dict(e) for e in r.get("episodes", [])] for k, r in runs.items()}
+
+
+def _labelled(a: str, b: str, c: dict[str, Any]) -> dict[str, Any]:
+    return {"a": a, "b": b, "label_a": ROWS[a].label, "label_b": ROWS[b].label, **c}
+
+
+def paired_comparisons(runs: dict[str, dict[str, Any]],
+                       episodes: dict[str, list[EpisodeResult]] | None = None) -> list[dict[str, Any]]:
+    """The key comparisons (:data:`COMPARISONS`) of the rows present that share tasks, each
+    :func:`~svll.eval.metrics.paired_comparison` plus ``a``, ``b`` (row keys) and their labels."""
+    eps = episodes if episodes is not None else _episodes(runs)
+    out = []
+    for a, b in COMPARISONS:
+        if a in runs and b in runs and (c := paired_comparison(eps[a], eps[b])) is not None:
+            out.append(_labelled(a, b, c))
+    return out
+
+
+def stage_ordering(runs: dict[str, dict[str, Any]],
+                   episodes: dict[str, list[EpisodeResult]] | None = None) -> dict[str, Any] | None:
+    """The stages' rows (:data:`ORDERED_ROWS` present) by SR, highest first (ties: SPL, then report order),
+    and every pair whose SR differs significantly on the tasks both played (McNemar's exact test).
+
+    Returns:
+        ``None`` with fewer than two such rows, else ``{"rows": [key, ...], "SR": {key: value},
+        "above": [{"a", "b", "wins", "losses", "p"}, ...]}`` (``a`` significantly above ``b``) and
+        ``"tests"``: how many pairs were tested.
+    """
+    eps = episodes if episodes is not None else _episodes(runs)
+    keys = [k for k in ORDERED_ROWS if k in runs and eps.get(k)]
+    if len(keys) < 2:
+        return None
+    order = sorted(keys, key=lambda k: (-runs[k]["metrics"]["SR"]["value"], -runs[k]["metrics"]["SPL"]["value"],
+                                        ORDERED_ROWS.index(k)))
+    above, tests = [], 0
+    for i, a in enumerate(order):
+        for b in order[i + 1:]:
+            c = paired_comparison(eps[a], eps[b])
+            if c is None:
+                continue
+            tests += 1
+            sr = c["SR"]
+            if sr["p"] < ALPHA and sr["wins"] > sr["losses"]:
+                above.append({"a": a, "b": b, "wins": sr["wins"], "losses": sr["losses"], "p": sr["p"]})
+    return {"rows": order, "SR": {k: runs[k]["metrics"]["SR"]["value"] for k in order}, "above": above,
+            "tests": tests}
+
+
+def _ordering_sentence(ordering: dict[str, Any]) -> str:
+    rows, sr = ordering["rows"], ordering["SR"]
+    chain = ROWS[rows[0]].label + f" {100 * sr[rows[0]]:.1f}%"
+    for prev, k in zip(rows, rows[1:]):
+        chain += f" {'>' if sr[prev] > sr[k] else '='} {ROWS[k].label} {100 * sr[k]:.1f}%"
+    text = f"The stages by SR: {chain}."
+    if not ordering["above"]:
+        return text + (f" No row is significantly above another (McNemar p < {ALPHA} on the same tasks, "
+                       f"{ordering['tests']} pairs tested): the order is within chance.")
+    groups: dict[str, list[str]] = {}
+    for pair in ordering["above"]:
+        groups.setdefault(pair["a"], []).append(ROWS[pair["b"]].label)
+    parts = [f"{ROWS[a].label} above {_and(bs)}" for a, bs in groups.items()]
+    return (text + f" Significantly (McNemar p < {ALPHA} on the same tasks; {ordering['tests']} pairs tested, "
+            f"no correction): {'; '.join(parts)}; every other difference is within chance.")
+
+
+def _and(names: list[str]) -> str:
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
 
 
 def _pct(m: dict[str, Any]) -> str:
@@ -35,7 +131,7 @@ def _pct(m: dict[str, Any]) -> str:
 
 
 def _compare(a: dict[str, Any], b: dict[str, Any]) -> str:
-    """``higher``/``lower`` when the 95% intervals do not overlap, else ``overlap``."""
+    """``higher``/``lower`` when the 95% intervals do not overlap, else ``overlap`` (results without episodes)."""
     if a["ci95"][0] > b["ci95"][1]:
         return "higher"
     if a["ci95"][1] < b["ci95"][0]:
@@ -43,17 +139,50 @@ def _compare(a: dict[str, Any], b: dict[str, Any]) -> str:
     return "overlap"
 
 
+def _p(p: float) -> str:
+    """``p = 0.039``, or ``p < 0.001``."""
+    text = format_p(p)
+    return f"p {text[0]} {text[1:]}" if text.startswith("<") else f"p = {text}"
+
+
+def _paired_verdict(c: dict[str, Any]) -> str:
+    """``higher``/``lower`` when McNemar's test on the pairs is significant, else ``same``."""
+    sr = c["SR"]
+    if sr["p"] >= ALPHA or sr["wins"] == sr["losses"]:
+        return "same"
+    return "higher" if sr["wins"] > sr["losses"] else "lower"
+
+
+def _evidence(c: dict[str, Any]) -> str:
+    sr, spl = c["SR"], c["SPL"]
+    low, high = spl["ci95"]
+    return (f"SR {100 * sr['a']:.1f}% vs {100 * sr['b']:.1f}% on the same {c['n']} tasks ({sr['wins']} won, "
+            f"{sr['losses']} lost; McNemar {_p(sr['p'])}), SPL {100 * spl['diff']:+.1f} points "
+            f"[{100 * low:+.1f}, {100 * high:+.1f}] (paired bootstrap {_p(spl['p'])})")
+
+
+_NAMES = {("stage3", "stage2"): ("Stage 3 (LoRA + Bias-DPO)", "Stage 2"),
+          ("stage2", "direct_stage2"): ("Stage 2 after Stage 1", "Direct Stage 2 (no Stage 1)"),
+          ("stage2", "stage1"): ("Stage 2", "Stage 1 alone"),
+          ("stage2", "base"): ("Stage 2", "the zero-shot base")}
+
+
 def findings(runs: dict[str, dict[str, Any]]) -> list[str]:
-    """Plain statements the table supports (SR compared by non-overlapping 95% intervals), honest either way."""
+    """Plain statements the table supports, honest either way: rows that played the same tasks are judged on
+    the pairs (McNemar's exact test for SR, significant at :data:`ALPHA`); rows without episodes by
+    non-overlapping 95% intervals."""
     sr = {k: r["metrics"]["SR"] for k, r in runs.items()}
+    eps = _episodes(runs)
     out: list[str] = []
     trained = [k for k in ("stage1", "stage2", "stage3", "direct_stage2") if k in sr]
     if trained:
         best = max(trained, key=lambda k: sr[k]["value"])
         line = f"Best trained row: {ROWS[best].label}, SR {_pct(sr[best])}."
         if "random" in sr:
-            verdict = _compare(sr[best], sr["random"])
-            line += (f" The random policy's SR is {_pct(sr['random'])}: "
+            c = paired_comparison(eps[best], eps["random"])
+            verdict = _paired_verdict(c) if c is not None else _compare(sr[best], sr["random"])
+            how = f" (McNemar {_p(c['SR']['p'])} on the same {c['n']} tasks)" if c is not None else ""
+            line += (f" The random policy's SR is {_pct(sr['random'])}{how}: "
                      + ("the model learned far more than chance." if verdict == "higher"
                         else "not clearly above chance — this run shows plumbing, not learning."))
         out.append(line)
@@ -63,29 +192,40 @@ def findings(runs: dict[str, dict[str, Any]]) -> list[str]:
             out.append(f"With exactly a policy's inputs (the current frames and the action list) the expert's "
                        f"strategy reaches SR {_pct(sr['expert_history'])}; the full expert's success also rests on "
                        f"what earlier frames showed.{share}")
-    pairs = [("stage3", "stage2", "Stage 3 (LoRA + Bias-DPO)", "Stage 2"),
-             ("stage2", "direct_stage2", "Stage 2 after Stage 1", "Direct Stage 2 (no Stage 1)"),
-             ("stage2", "base", "Stage 2", "the zero-shot base")]
-    for a, b, name_a, name_b in pairs:
-        if a in sr and b in sr:
+    for (a, b), (name_a, name_b) in _NAMES.items():
+        if a not in sr or b not in sr:
+            continue
+        c = paired_comparison(eps[a], eps[b])
+        if c is not None:
+            verdict, evidence = _paired_verdict(c), _evidence(c)
+            unclear = f"{name_a} does not clearly beat {name_b} in this setting: {evidence}: within chance."
+        else:
             verdict = _compare(sr[a], sr[b])
+            evidence = f"SR {_pct(sr[a])} vs {_pct(sr[b])}"
             diff = 100 * (sr[a]["value"] - sr[b]["value"])
-            if verdict == "higher":
-                text = f"{name_a} beats {name_b}: SR {_pct(sr[a])} vs {_pct(sr[b])}."
-            elif verdict == "lower":
-                text = f"{name_a} does not beat {name_b}; it is worse: SR {_pct(sr[a])} vs {_pct(sr[b])}."
-            else:
-                text = (f"{name_a} does not clearly beat {name_b} in this setting: SR {_pct(sr[a])} vs {_pct(sr[b])} "
-                        f"({diff:+.1f} points, the 95% intervals overlap).")
-            if a == "stage3":
-                cvr = runs["stage3"]["metrics"]["CVR"], runs["stage2"]["metrics"]["CVR"]
-                text += f" CVR {_pct(cvr[0])} vs {_pct(cvr[1])}."
-            out.append(text)
+            unclear = (f"{name_a} does not clearly beat {name_b} in this setting: {evidence} ({diff:+.1f} points, "
+                       "the 95% intervals overlap).")
+        if verdict == "higher":
+            text = f"{name_a} beats {name_b}: {evidence}."
+        elif verdict == "lower":
+            text = f"{name_a} does not beat {name_b}; it is worse: {evidence}."
+        else:
+            text = unclear
+        if a == "stage3":
+            cvr = runs["stage3"]["metrics"]["CVR"], runs["stage2"]["metrics"]["CVR"]
+            text += f" CVR {_pct(cvr[0])} vs {_pct(cvr[1])}."
+        out.append(text)
     if "stage2" in sr and "stage2_blank" in sr:
-        verdict = _compare(sr["stage2"], sr["stage2_blank"])
+        c = paired_comparison(eps["stage2"], eps["stage2_blank"])
+        verdict = _paired_verdict(c) if c is not None else _compare(sr["stage2"], sr["stage2_blank"])
+        how = (f" ({c['SR']['wins']} tasks lost to the blanking, {c['SR']['losses']} won; McNemar {_p(c['SR']['p'])})"
+               if c is not None else "")
         out.append(f"Fed a blank frame, the Stage-2 policy's SR goes from {_pct(sr['stage2'])} to "
-                   f"{_pct(sr['stage2_blank'])}: " + ("the model uses the image." if verdict == "higher"
-                                                      else "no clear drop — the image is not shown to matter here."))
+                   f"{_pct(sr['stage2_blank'])}{how}: " + ("the model uses the image." if verdict == "higher"
+                                                           else "no clear drop — the image is not shown to matter here."))
+    ordering = stage_ordering(runs, eps)
+    if ordering is not None:
+        out.append(_ordering_sentence(ordering))
     return out
 
 
@@ -150,6 +290,18 @@ def write_pipeline_report(pipeline: PipelineView) -> Path:
         "", "## Findings", "",
     ]
     out += [f"- {line}" for line in findings(runs)] + [""]
+    episodes = _episodes(runs)
+    comparisons = paired_comparisons(runs, episodes)
+    if comparisons:
+        out += ["## Paired comparisons", "",
+                "Every row played the same held-out tasks, so rows are compared task by task: A won / lost counts "
+                "the tasks A solved and B did not, and the reverse; McNemar's exact test on those discordant tasks "
+                "judges ΔSR, a paired bootstrap over tasks (seeded) ΔSPL. Differences are A − B in points; "
+                f"significant below p = {ALPHA}.", ""]
+        out += paired_table(comparisons) + [""]
+    atomic_write_json(root / COMPARISONS_FILENAME, {
+        "schema": "svll.pipeline.comparisons/1", "alpha": ALPHA, "resamples": BOOTSTRAP_RESAMPLES,
+        "comparisons": comparisons, "ordering": stage_ordering(runs, episodes)})
     # The evaluation report, one heading level down.
     for line in evaluation.splitlines():
         out.append("#" + line if line.startswith("#") else line)
