@@ -11,7 +11,8 @@ from pathlib import Path
 from typing import Any
 
 from svll.errors import DataError
-from svll.pipeline.steps import PipelineStep, RunLayout, StepRunner, WorkerSpec
+from svll.pipeline.jobs import ParallelStepRunner
+from svll.pipeline.steps import PipelineStep, RunLayout, WorkerSpec
 
 # name -> (deps, seconds asleep)
 STEPS: dict[str, tuple[tuple[str, ...], float]] = {
@@ -19,7 +20,7 @@ STEPS: dict[str, tuple[tuple[str, ...], float]] = {
 }
 
 
-class FakeRunner(StepRunner):
+class FakeRunner(ParallelStepRunner):
     """Steps ``a``, ``b`` (independent), ``c`` (reads both), ``d`` (reads ``a``), ``e`` (reads ``d``); ``payload`` may make one fail
     (``fail``: its name; ``kind``: ``svll`` for bad input, ``bug`` for a ZeroDivisionError) or sleep longer."""
 

@@ -1,11 +1,12 @@
 """Steps side by side: a pool of worker processes, each running one step at a time (``jobs`` above 1).
 
-The scheduler (:func:`run_parallel`) runs in the pipeline's own process and keeps everything a
-sequential run keeps: the started and done markers, the fingerprints (a step's inputs are the run ids of
-the steps it reads, known once they finish), the log. A step starts when every step it reads has
+:class:`ParallelStepRunner` is a :class:`~svll.pipeline.steps.StepRunner` that says how a worker
+rebuilds it (:meth:`ParallelStepRunner.worker_spec`). The scheduler (:func:`run_parallel`) runs in the
+pipeline's own process and keeps everything a sequential run keeps: the started and done markers, the
+fingerprints (a step's inputs are the run ids of the steps it reads, known once they finish), the log. A step starts when every step it reads has
 finished, the earlier in the list first, in the first idle worker (at most ``jobs`` workers, started as
 needed). A worker (:mod:`svll.pipeline.worker`) rebuilds the runner from a :class:`WorkerSpec` once,
-imports torch once, then runs the steps it is sent.
+imports what the steps need once (torch, for the pipeline's), then runs the steps it is sent.
 
 What a worker prints (stdout and stderr, progress lines included: off a terminal they are throttled whole
 lines, :mod:`svll.progress`) comes back through pipes and is written here line by line, each line whole
@@ -22,6 +23,7 @@ its cause (shown by ``--debug``); any other exception as :class:`StepFailed`.
 
 from __future__ import annotations
 
+import abc
 import json
 import os
 import queue
@@ -32,9 +34,17 @@ import threading
 from dataclasses import dataclass
 from typing import IO, Any
 
-from svll.pipeline.steps import PipelineStep, StepError, StepOutcome, StepRunner, WorkerSpec, fingerprint
+from svll.pipeline.steps import (
+    PipelineStep,
+    RunLayout,
+    StepError,
+    StepOutcome,
+    StepRunner,
+    WorkerSpec,
+    fingerprint,
+)
 
-__all__ = ["CONTROL", "StepFailed", "WorkerTraceback", "run_parallel"]
+__all__ = ["CONTROL", "ParallelStepRunner", "StepFailed", "WorkerTraceback", "run_parallel"]
 
 CONTROL = "\x1esvll-worker:"
 """Starts a control line of a worker (``step NAME`` on stdout and stderr, ``result JSON`` on stdout)."""
@@ -49,6 +59,40 @@ class WorkerTraceback(Exception):
 
 class StepFailed(RuntimeError):
     """A step raised something other than bad input (a bug) in its worker: the message names the step."""
+
+
+class ParallelStepRunner(StepRunner, abc.ABC):
+    """A step runner whose steps run side by side in up to ``jobs`` worker processes.
+
+    Attributes:
+        jobs: steps side by side at most (1: one after the other in this process, as :class:`StepRunner`).
+        threads: torch CPU threads of each process running steps (``None``: torch's default in this process;
+            in a worker, the cores shared out among the jobs).
+    """
+
+    def __init__(self, layout: RunLayout, steps: list[PipelineStep], echo: Any = print, *, jobs: int = 1,
+                 threads: int | None = None) -> None:
+        if jobs < 1:
+            raise ValueError(f"jobs must be >= 1, got {jobs}")
+        super().__init__(layout, steps, echo, threads=threads)
+        self.jobs = jobs
+
+    @abc.abstractmethod
+    def worker_spec(self) -> WorkerSpec:
+        """How a worker process rebuilds this runner (its factory must give the same steps, same configs)."""
+
+    def worker_threads(self) -> int:
+        """torch threads of each worker process: ``threads``, or the cores shared out among ``jobs`` when unset."""
+        if self.threads is not None:
+            return self.threads
+        return max(1, (os.cpu_count() or 1) // self.jobs)
+
+    def parallel_jobs(self, todo: int) -> int:
+        """``jobs`` when two or more steps are to run, else 1 (a single step runs here, without a worker)."""
+        return self.jobs if todo > 1 else 1
+
+    def run_parallel(self) -> list[StepOutcome]:
+        return run_parallel(self, self.worker_spec())
 
 
 @dataclass
@@ -163,7 +207,7 @@ def _failure(step: str, result: dict[str, Any]) -> Exception:
     return err
 
 
-def run_parallel(runner: StepRunner, spec: WorkerSpec) -> list[StepOutcome]:
+def run_parallel(runner: ParallelStepRunner, spec: WorkerSpec) -> list[StepOutcome]:
     """Run ``runner``'s steps, those whose inputs are ready side by side in up to ``runner.jobs`` workers.
 
     Returns:
@@ -217,7 +261,7 @@ def run_parallel(runner: StepRunner, spec: WorkerSpec) -> list[StepOutcome]:
     return [outcomes[s.name] for s in runner.steps]
 
 
-def _dispatch(runner: StepRunner, spec: WorkerSpec, pending: list[PipelineStep], outcomes: dict[str, StepOutcome],
+def _dispatch(runner: ParallelStepRunner, spec: WorkerSpec, pending: list[PipelineStep], outcomes: dict[str, StepOutcome],
               workers: list[Worker], idle: list[Worker], events: queue.Queue[tuple[str, Worker, Any]]) -> None:
     """Skip the ready steps already done and start the ready others while workers are free, in list order."""
     again = True
@@ -248,7 +292,7 @@ def _dispatch(runner: StepRunner, spec: WorkerSpec, pending: list[PipelineStep],
             break
 
 
-def _stop_others(runner: StepRunner, workers: list[Worker], failed: str) -> None:
+def _stop_others(runner: ParallelStepRunner, workers: list[Worker], failed: str) -> None:
     for w in workers:
         if w.running is not None:
             runner.echo(f"{runner.tag(w.running.step)} stopped: step {failed} failed")

@@ -54,8 +54,9 @@ from svll.config.overrides import expand_dotted, has_dotted, merge, read_yaml, s
 from svll.config.pipeline import ROWS, STEPS, PipelineConfig, Row, read_pipeline_config
 from svll.config.stages import STAGE_CONFIGS, StageConfig
 from svll.errors import ConfigError, SvllError
+from svll.pipeline.jobs import ParallelStepRunner
 from svll.pipeline.report import COMPARISONS_FILENAME
-from svll.pipeline.steps import PipelineResult, PipelineStep, RunLayout, StepRunner, WorkerSpec
+from svll.pipeline.steps import PipelineResult, PipelineStep, RunLayout, WorkerSpec
 from svll.sim.views import OBSERVE_ORDER
 
 __all__ = [
@@ -141,7 +142,7 @@ def resolve_stage_configs(cfg: PipelineConfig, *, source: str = "pipeline") -> d
     }
 
 
-class Pipeline(StepRunner):
+class Pipeline(ParallelStepRunner):
     """Builds the SVLL step list from a config and runs it, skipping what is already done."""
 
     def __init__(self, cfg: PipelineConfig, *, progress: bool = True, echo: Callable[[str], None] = print,

@@ -9,9 +9,9 @@ id, everything that read its output is redone too. A step that died before its m
 marker has the same fingerprint and which left a checkpoint resumes from it.
 
 Steps form a DAG: each names the steps whose outputs it reads (``deps``, all earlier in the list).
-With ``jobs`` above 1 (and a runner that says how a worker rebuilds it, :meth:`StepRunner.worker_spec`)
-the steps whose inputs are ready run side by side, each in a worker process (:mod:`svll.pipeline.jobs`);
-this process keeps the markers, fingerprints and the log exactly as in a sequential run.
+:class:`StepRunner` runs them one after the other in list order; its subclass
+:class:`svll.pipeline.jobs.ParallelStepRunner` runs those whose inputs are ready side by side, each in
+a worker process, keeping the markers, fingerprints and the log exactly as a sequential run does.
 """
 
 from __future__ import annotations
@@ -19,7 +19,6 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import json
-import os
 import shutil
 import threading
 import time
@@ -212,18 +211,13 @@ class StepRunner:
     Attributes:
         layout: the run directory.
         steps: the steps, in order (each reads only steps before it).
-        jobs: steps run side by side at most (1: one after the other, in this process, in list order).
-        threads: torch CPU threads per process running steps (``None``: torch's default; with ``jobs``
-            above 1, the cores shared out among the workers).
+        threads: torch CPU threads while steps run in this process (``None``: torch's default).
     """
 
     def __init__(self, layout: RunLayout, steps: list[PipelineStep], echo: Callable[[str], None] = print, *,
-                 jobs: int = 1, threads: int | None = None) -> None:
-        if jobs < 1:
-            raise ValueError(f"jobs must be >= 1, got {jobs}")
+                 threads: int | None = None) -> None:
         self.layout = layout
         self.steps = steps
-        self.jobs = jobs
         self.threads = threads
         self._echo = echo
         self.output_lock = threading.Lock()
@@ -238,9 +232,13 @@ class StepRunner:
             with open(log, "a", encoding="utf-8") as f:
                 f.write(f"{stamp} {line}\n")
 
-    def worker_spec(self) -> WorkerSpec | None:
-        """How a worker process rebuilds this runner; ``None`` (the default): steps run in this process only."""
-        return None
+    def parallel_jobs(self, todo: int) -> int:
+        """How many steps run side by side when ``todo`` steps are to run (here: 1, one after the other)."""
+        return 1
+
+    def run_parallel(self) -> list[StepOutcome]:
+        """Run the steps side by side (a subclass's; :class:`svll.pipeline.jobs.ParallelStepRunner`)."""
+        raise NotImplementedError
 
     def check_dag(self) -> None:
         """Names are distinct and every step reads only steps before it (so the list order is a valid
@@ -257,8 +255,8 @@ class StepRunner:
     def run_steps(self, from_step: str | None = None) -> PipelineResult:
         """Run every step not already done with the same fingerprint; ``from_step`` drops its marker and every later one's.
 
-        With ``jobs`` above 1 and two or more steps to run, steps whose inputs are ready run side by side in
-        worker processes, the earlier in the list first; otherwise one after the other in this process.
+        With :meth:`parallel_jobs` above 1, steps whose inputs are ready run side by side (:meth:`run_parallel`);
+        otherwise one after the other in this process, in list order.
         """
         self.check_dag()
         names = [s.name for s in self.steps]
@@ -270,14 +268,12 @@ class StepRunner:
                 self.layout.marker(name).unlink(missing_ok=True)
         plan = self.plan()
         todo = [n for n, status in plan.items() if status != "skip"]
-        spec = self.worker_spec() if self.jobs > 1 and len(todo) > 1 else None
+        jobs = self.parallel_jobs(len(todo))
         self.echo(f"svll pipeline: {root} ({len(names)} steps: {len(names) - len(todo)} done before, "
                   f"{len(todo)} to run{', from ' + from_step if from_step else ''}"
-                  f"{f'; {self.jobs} jobs' if spec is not None else ''})")
-        if spec is not None:
-            from svll.pipeline.jobs import run_parallel
-
-            outcomes = run_parallel(self, spec)
+                  f"{f'; {jobs} jobs' if jobs > 1 else ''})")
+        if jobs > 1:
+            outcomes = self.run_parallel()
         else:
             with self._torch_threads():
                 outcomes = self._run_sequential()
@@ -336,12 +332,6 @@ class StepRunner:
             yield
         finally:
             torch.set_num_threads(before)
-
-    def worker_threads(self) -> int | None:
-        """torch threads of each worker process: ``threads``, or the cores shared out among ``jobs`` when unset."""
-        if self.threads is not None:
-            return self.threads
-        return max(1, (os.cpu_count() or 1) // self.jobs)
 
     def plan(self) -> dict[str, str]:
         """Per step: ``skip`` (done, same fingerprint), ``resume`` (a checkpoint of the same config) or ``run``."""
