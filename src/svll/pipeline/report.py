@@ -260,7 +260,8 @@ def _loss_curves(stage_reports: dict[str, dict[str, Any]], path: Path) -> Path |
 
 
 def write_pipeline_report(pipeline: PipelineView) -> Path:
-    """``report.md`` (+ ``report.png``, ``loss_curves.png``): findings, Table 1 and the rest, training, preferences."""
+    """``report.md`` (+ ``report.png``, ``loss_curves.png``): findings, paired comparisons, Table 1 and the rest,
+    training, preferences; ``comparisons.json``: the paired comparisons and the stages' ordering."""
     from svll.eval.report import write_report
     from svll.eval.results import read_results
     from svll.preferences import format_summary
