@@ -38,6 +38,7 @@ class FakeRunner(ParallelStepRunner):
     def _runner(self, name: str, deps: tuple[str, ...], sleep: float, out: Path):
         def run(resume: bool) -> dict[str, Any]:
             start = time.time()
+            (self.layout.root / f"{name}.pid").write_text(str(os.getpid()))
             print(f"{name} says hello", flush=True)
             sys.stdout.write(f"{name} part one, ")  # a line written in two pieces stays one line
             sys.stdout.flush()

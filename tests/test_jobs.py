@@ -76,6 +76,51 @@ def test_a_failing_step_stops_the_others_and_a_rerun_skips_what_finished(tmp_pat
                                                         "e": "ran"}
 
 
+def test_a_killed_parallel_run_leaves_no_worker_and_resumes(tmp_path):
+    """SIGKILL of the scheduler mid-run: its workers notice and exit; the rerun skips what had finished."""
+    import subprocess
+    import sys
+    import time
+
+    tests = str(Path(__file__).parent)
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); from pipeline_fakes import FakeRunner; "
+            "FakeRunner({'root': sys.argv[2], 'sleep': {'a': 0.1, 'b': 60, 'e': 60}}, echo=print, jobs=2).run_steps()")
+    proc = subprocess.Popen([sys.executable, "-c", code, tests, str(tmp_path)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 60
+        pids = [tmp_path / "b.pid", tmp_path / "e.pid"]
+        while not all(p.exists() for p in pids) and time.time() < deadline:  # a and d done, e and b running
+            time.sleep(0.1)
+        assert all(p.exists() for p in pids)
+        time.sleep(0.2)  # the pid files are whole
+    finally:
+        proc.kill()
+        proc.wait()
+    workers = [int((tmp_path / f"{n}.pid").read_text()) for n in "be"]
+    deadline = time.time() + 10
+    while time.time() < deadline and any(_alive(pid) for pid in workers):
+        time.sleep(0.2)
+    assert not any(_alive(pid) for pid in workers)
+    assert not (tmp_path / "steps" / "e.done.json").exists()
+    result = _run(tmp_path, 2, sleep={"a": 0.1, "b": 0.1})
+    assert {o.name: o.status for o in result.steps} == {"a": "skipped", "b": "ran", "c": "ran", "d": "skipped",
+                                                        "e": "ran"}
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie (exited, not yet reaped by its parent) counts as gone
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
 def test_a_bug_in_a_step_is_no_input_error_and_keeps_its_traceback(tmp_path):
     with pytest.raises(StepFailed, match=r"step a failed: ZeroDivisionError: division by zero") as info:
         _run(tmp_path, 2, fail="a", kind="bug", sleep={"a": 0.1, "b": 0.1})
