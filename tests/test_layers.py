@@ -15,7 +15,7 @@ from pathlib import Path
 SRC = Path(__file__).resolve().parents[1] / "src"
 
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("errors", "atomic", "plugins", "progress"),  # standard library (and tqdm) only
+    ("errors", "atomic", "locks", "plugins", "progress"),  # standard library (and tqdm) only
     ("actions", "losses", "sim"),
     ("config", "data", "envs"),
     ("modeling", "eval"),
@@ -36,6 +36,7 @@ NO_TORCH: dict[str, tuple[str, ...]] = {
     "actions": ("torch", "transformers"),
     "errors": ("torch", "transformers"),
     "atomic": ("torch", "transformers"),
+    "locks": ("torch", "transformers"),
     "progress": ("torch", "transformers"),
 }
 """Third-party packages a group of modules must not import."""

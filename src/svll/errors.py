@@ -54,3 +54,10 @@ class ActionParseError(SvllError, ValueError):
 
 class ModelLoadError(SvllError):
     """A model or processor could not be loaded from the given path or hub id."""
+
+
+class OutputError(SvllError, OSError):
+    """An output cannot be written (an unwritable place, a full disk); the message names the path.
+
+    An :class:`OSError` too, so code that catches the writer's own errors keeps catching them.
+    """

@@ -47,6 +47,7 @@ from svll.config.overrides import expand_dotted, has_dotted, merge, read_yaml, s
 from svll.config.pipeline import ROWS, STEPS, PipelineConfig, Row, read_pipeline_config
 from svll.config.stages import STAGE_CONFIGS, StageConfig
 from svll.errors import ConfigError, SvllError
+from svll.locks import lock_directory
 from svll.pipeline.steps import PipelineResult, PipelineStep, RunLayout, StepRunner
 from svll.sim.views import OBSERVE_ORDER
 
@@ -389,13 +390,15 @@ def run_pipeline(cfg: PipelineConfig, *, from_step: str | None = None, progress:
     for warning in config_warnings(cfg):
         echo(f"svll pipeline: warning: {warning}")
     pipeline = Pipeline(cfg, progress=progress, echo=echo, command=command)
-    if cfg.threads is None:
-        return pipeline.run(from_step)
-    import torch
+    # The run directory is locked for the whole run: its stages (in this process or a child) share the lock.
+    with lock_directory(cfg.output_dir, what="run directory", command=command):
+        if cfg.threads is None:
+            return pipeline.run(from_step)
+        import torch
 
-    before = torch.get_num_threads()
-    torch.set_num_threads(cfg.threads)
-    try:
-        return pipeline.run(from_step)
-    finally:
-        torch.set_num_threads(before)
+        before = torch.get_num_threads()
+        torch.set_num_threads(cfg.threads)
+        try:
+            return pipeline.run(from_step)
+        finally:
+            torch.set_num_threads(before)

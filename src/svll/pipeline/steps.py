@@ -137,7 +137,9 @@ def _remove(path: Path) -> None:
 
 
 def _has_checkpoint(out: Path) -> bool:
-    return out.is_dir() and any(p.is_dir() for p in out.glob("checkpoint-*"))
+    from svll.trainers.stages import checkpoint_problem
+
+    return out.is_dir() and any(p.is_dir() and checkpoint_problem(p) is None for p in out.glob("checkpoint-*"))
 
 
 @dataclass

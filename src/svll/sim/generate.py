@@ -35,6 +35,7 @@ from PIL import Image, ImageDraw
 
 from svll.actions import FEEDBACK_TAG, HISTORY_ACTIONS, IMAGE_TAG, HistoryActions, to_embodied_reasoner
 from svll.atomic import atomic_write_bytes
+from svll.locks import lock_directory
 from svll.progress import progress_bar
 from svll.sim.episode import ExpertEpisode, ExpertStep, make_instance, run_expert
 from svll.sim.render import encode_png, frame_size, load_font, render_views
@@ -273,60 +274,60 @@ def generate_dataset(
         raise SimError(f"--image-size: {exc}") from None
     seeds = split_seeds(split, seed, episodes)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    settings = dict(split=split, seed=seed, episodes=episodes, size=list(size), labels=labels,
-                    categories=list(categories), perturb_rate=perturb_rate)
-    if mistake_rate:
-        settings["mistake_rate"] = mistake_rate  # absent when 0: earlier runs keep their names
-        if mistake_history != "attempted":
-            settings["mistake_history"] = mistake_history
-    run = _run_name(**settings)
-    records: list[dict[str, Any]] = []
-    task_lines: list[str] = []
-    n_steps = n_images = n_decidable = n_mistakes = n_feedback = 0
-    bar = progress_bar(seeds, desc="svll sim generate", unit="episode", enabled=progress)
-    for s in bar:
-        category = category_for_seed(s, categories)
-        instance = make_instance(s, category)
-        clean = run_expert(instance, perturb_rate=perturb_rate)
-        episode = run_expert(instance, perturb_rate=perturb_rate, mistake_rate=mistake_rate) if mistake_rate else clean
-        if not (clean.success and episode.success):  # pragma: no cover - make_instance only returns solvable tasks
-            raise SimError(f"the expert failed task {s}-{category}; please report this")
-        task_id = f"{s}-{category}"
-        paths: list[list[str]] = []
-        if not tasks_only:
-            for t, step in enumerate(episode.steps):
-                frames = render_views(step.views, size, labels=labels)
-                rels = []
-                for k, img in enumerate(frames):
-                    rel = f"images/{run}/{task_id}/{t:02d}_{k}.png"
-                    atomic_write_bytes(out / rel, encode_png(img))
-                    rels.append(rel)
-                paths.append(rels)
-                n_images += len(rels)
-            records.append(episode_record(episode, paths, mistake_history=mistake_history))
-        feedback = sum(_feedback_turn(st, mistake_history) for st in episode.steps)
-        n_steps += len(episode.steps) - feedback
-        n_decidable += sum(st.decision.decidable_from_frame for st in episode.steps if not st.mistake)
-        n_mistakes += sum(st.mistake for st in episode.steps) - feedback
-        n_feedback += feedback
-        line = task_line(clean, split=split, image_size=list(size))
-        task_lines.append(json.dumps(line))
-    bar.close()
+    with lock_directory(out, what="dataset folder"):
+        settings = dict(split=split, seed=seed, episodes=episodes, size=list(size), labels=labels,
+                        categories=list(categories), perturb_rate=perturb_rate)
+        if mistake_rate:
+            settings["mistake_rate"] = mistake_rate  # absent when 0: earlier runs keep their names
+            if mistake_history != "attempted":
+                settings["mistake_history"] = mistake_history
+        run = _run_name(**settings)
+        records: list[dict[str, Any]] = []
+        task_lines: list[str] = []
+        n_steps = n_images = n_decidable = n_mistakes = n_feedback = 0
+        bar = progress_bar(seeds, desc="svll sim generate", unit="episode", enabled=progress)
+        for s in bar:
+            category = category_for_seed(s, categories)
+            instance = make_instance(s, category)
+            clean = run_expert(instance, perturb_rate=perturb_rate)
+            episode = run_expert(instance, perturb_rate=perturb_rate, mistake_rate=mistake_rate) if mistake_rate else clean
+            if not (clean.success and episode.success):  # pragma: no cover - make_instance only returns solvable tasks
+                raise SimError(f"the expert failed task {s}-{category}; please report this")
+            task_id = f"{s}-{category}"
+            paths: list[list[str]] = []
+            if not tasks_only:
+                for t, step in enumerate(episode.steps):
+                    frames = render_views(step.views, size, labels=labels)
+                    rels = []
+                    for k, img in enumerate(frames):
+                        rel = f"images/{run}/{task_id}/{t:02d}_{k}.png"
+                        atomic_write_bytes(out / rel, encode_png(img))
+                        rels.append(rel)
+                    paths.append(rels)
+                    n_images += len(rels)
+                records.append(episode_record(episode, paths, mistake_history=mistake_history))
+            feedback = sum(_feedback_turn(st, mistake_history) for st in episode.steps)
+            n_steps += len(episode.steps) - feedback
+            n_decidable += sum(st.decision.decidable_from_frame for st in episode.steps if not st.mistake)
+            n_mistakes += sum(st.mistake for st in episode.steps) - feedback
+            n_feedback += feedback
+            line = task_line(clean, split=split, image_size=list(size))
+            task_lines.append(json.dumps(line))
+        bar.close()
 
-    previous = _previous_run(out)
-    if not tasks_only:
-        atomic_write_bytes(out / "train.json", json.dumps(records, ensure_ascii=False).encode("utf-8"))
-    atomic_write_bytes(out / "tasks.jsonl", ("\n".join(task_lines) + "\n").encode("utf-8"))
-    manifest = dict(settings, run=run, tasks_only=tasks_only, n_episodes=episodes, n_steps=n_steps,
-                    n_images=n_images, n_decidable=n_decidable, n_mistakes=n_mistakes,
-                    **({"n_feedback": n_feedback} if n_feedback else {}), seeds=[seeds[0], seeds[-1]])
-    atomic_write_bytes(out / "manifest.json", json.dumps(manifest, indent=2).encode("utf-8"))
-    if previous and previous != run and not tasks_only:
-        shutil.rmtree(out / "images" / previous, ignore_errors=True)
-    return GenerationReport(
-        out, episodes, n_steps, n_images, n_decidable, (seeds[0], seeds[-1]), split, n_mistakes, n_feedback
-    )
+        previous = _previous_run(out)
+        if not tasks_only:
+            atomic_write_bytes(out / "train.json", json.dumps(records, ensure_ascii=False).encode("utf-8"))
+        atomic_write_bytes(out / "tasks.jsonl", ("\n".join(task_lines) + "\n").encode("utf-8"))
+        manifest = dict(settings, run=run, tasks_only=tasks_only, n_episodes=episodes, n_steps=n_steps,
+                        n_images=n_images, n_decidable=n_decidable, n_mistakes=n_mistakes,
+                        **({"n_feedback": n_feedback} if n_feedback else {}), seeds=[seeds[0], seeds[-1]])
+        atomic_write_bytes(out / "manifest.json", json.dumps(manifest, indent=2).encode("utf-8"))
+        if previous and previous != run and not tasks_only:
+            shutil.rmtree(out / "images" / previous, ignore_errors=True)
+        return GenerationReport(
+            out, episodes, n_steps, n_images, n_decidable, (seeds[0], seeds[-1]), split, n_mistakes, n_feedback
+        )
 
 
 def _previous_run(out: Path) -> str | None:

@@ -2,12 +2,20 @@
 
 from __future__ import annotations
 
+import json
+import logging
+import os
+import shutil
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from svll.config.stages import StageConfig
+from svll.locks import lock_directory
 
-__all__ = ["STAGE_RUNNERS", "run_stage"]
+__all__ = ["STAGE_RUNNERS", "checkpoint_problem", "drop_incomplete_checkpoints", "run_stage"]
+
+log = logging.getLogger("svll.train")
 
 
 def _sft(cfg: Any, progress: bool) -> Any:
@@ -29,5 +37,60 @@ The trainers are imported when a stage runs, so importing this table does not im
 
 def run_stage(cfg: StageConfig, *, progress: bool = True) -> Any:
     """Run the stage ``cfg.stage`` with its trainer; returns :class:`~svll.trainers.sft.SFTResult` or
-    :class:`~svll.trainers.bias_dpo.Stage3Result`."""
-    return STAGE_RUNNERS[cfg.stage](cfg, progress)
+    :class:`~svll.trainers.bias_dpo.Stage3Result`.
+
+    ``cfg.output_dir`` is locked while it runs (:func:`svll.locks.lock_directory`; a pipeline's lock on
+    its run directory covers its stages). A resumed run first sets aside a checkpoint that a kill
+    left incomplete (:func:`drop_incomplete_checkpoints`).
+
+    Raises:
+        DirectoryLocked: another process is writing ``output_dir``.
+    """
+    with lock_directory(cfg.output_dir, what="output_dir"):
+        if cfg.train.resume and drop_incomplete_checkpoints(cfg.output_dir) and not any(
+                p.is_dir() for p in Path(cfg.output_dir).glob("checkpoint-*")):
+            log.warning("%s: no whole checkpoint left: training from the start", cfg.output_dir)
+            cfg = cfg.model_copy(deep=True)
+            cfg.train.resume = False
+        return STAGE_RUNNERS[cfg.stage](cfg, progress)
+
+
+CHECKPOINT_LAST_FILE = "trainer_state.json"
+"""What ``transformers.Trainer`` writes last into a ``checkpoint-N`` folder: without it the save was cut short."""
+
+
+def checkpoint_problem(path: str | os.PathLike[str]) -> str | None:
+    """Why the ``checkpoint-N`` folder ``path`` is incomplete (a kill while saving it), or None if whole.
+
+    Whole means: ``trainer_state.json`` is there (the trainer writes it last) and every shard that a
+    ``*.safetensors.index.json`` lists exists.
+    """
+    ckpt = Path(path)
+    if not (ckpt / CHECKPOINT_LAST_FILE).is_file():
+        return f"no {CHECKPOINT_LAST_FILE}"
+    for index in ckpt.glob("*.safetensors.index.json"):
+        try:
+            shards = set(json.loads(index.read_text(encoding="utf-8"))["weight_map"].values())
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            return f"unreadable {index.name}"
+        missing = sorted(s for s in shards if not (ckpt / s).is_file())
+        if missing:
+            return f"shard {missing[0]} missing"
+    return None
+
+
+def drop_incomplete_checkpoints(output_dir: str | os.PathLike[str]) -> list[Path]:
+    """Remove the ``checkpoint-N`` folders of ``output_dir`` that a kill left incomplete; returns them.
+
+    A resumed run then continues from the last whole checkpoint (or from the start), never from a
+    half-saved one.
+    """
+    out = Path(output_dir)
+    dropped = []
+    for ckpt in sorted(out.glob("checkpoint-*")) if out.is_dir() else []:
+        if ckpt.is_dir() and (why := checkpoint_problem(ckpt)):
+            log.warning("%s is incomplete (%s; its save was cut short): removed, resuming from the one before",
+                        ckpt, why)
+            shutil.rmtree(ckpt)
+            dropped.append(ckpt)
+    return dropped
