@@ -132,7 +132,7 @@ def test_two_pipelines_on_one_run_directory(tmp_path: Path) -> None:
     seconds = time.perf_counter() - t0
     assert second.returncode == 2, err
     assert err.count("\n") == 1 and "is in use by" in err and f"pid {first.pid}" in err and str(run) in err
-    assert "Traceback" not in err and seconds < 30  # the time to import svll and read the config, no work
+    assert "Traceback" not in err and seconds < 20  # the time to start Python and read the config (before torch is imported), no work
     out, err = first.communicate(timeout=900)
     assert first.returncode == 0, err[-3000:]
     assert (run / "report.md").is_file() and not (run / LOCK_FILENAME).exists()

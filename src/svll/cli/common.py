@@ -10,6 +10,7 @@ from typing import Any, TypeVar
 
 from pydantic import BaseModel
 
+from svll.atomic import DISK_ERRNOS, write_failed
 from svll.config.overrides import validate
 from svll.errors import SvllError
 
@@ -79,6 +80,12 @@ def guarded(fn: Callable[[argparse.Namespace], int], args: argparse.Namespace) -
         if getattr(args, "debug", False):
             raise
         print(f"svll: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        # A full or read-only disk under a writer that is not svll's own (a library's save): one line too.
+        if getattr(args, "debug", False) or exc.errno not in DISK_ERRNOS:
+            raise
+        print(f"svll: error: {write_failed(exc.filename or 'an output', exc)}", file=sys.stderr)
         return 2
     finally:
         _end_process_group()

@@ -6,6 +6,7 @@ import argparse
 import glob
 import sys
 
+from svll.atomic import check_writable
 from svll.cli.common import add_field, config_from_args, image_size, leaf
 from svll.config.eval import EVAL_PROTOCOLS, EvalConfig
 from svll.data.records import HISTORY_ACTIONS
@@ -85,6 +86,9 @@ def run_eval(args: argparse.Namespace) -> int:
     from svll.eval.results import write_results
 
     cfg = config_from_args(EvalConfig, args, "svll eval", step_limits=dict(args.step_limits))
+    check_writable(args.out, what="--out")
+    if args.report:
+        check_writable(args.report, what="--report")
     results = evaluate(cfg, progress=not args.no_progress)
     write_results(results, args.out)
     seconds = results["config"]["seconds"]
@@ -111,6 +115,9 @@ def run_report(args: argparse.Namespace) -> int:
     from svll.eval.report import write_report
     from svll.eval.results import read_results
 
+    check_writable(args.out, what="--out")
+    if args.chart:
+        check_writable(args.chart, what="--chart")
     paths: list[str] = []
     for pattern in args.results:
         matched = sorted(glob.glob(pattern)) if glob.has_magic(pattern) else [pattern]
@@ -140,6 +147,7 @@ def run_import_er(args: argparse.Namespace) -> int:
     from svll.eval.er_import import import_er_results, imported_results
     from svll.eval.results import write_results
 
+    check_writable(args.out, what="--out")
     imported = import_er_results(args.inputs, on_error=args.on_error)
     results = imported_results(imported, label=args.label, inputs=args.inputs)
     write_results(results, args.out)

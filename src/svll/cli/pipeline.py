@@ -26,12 +26,19 @@ def add_pipeline_parser(sub: argparse._SubParsersAction) -> None:
 
 def run_pipeline_command(args: argparse.Namespace) -> int:
     """The ``svll pipeline`` command."""
-    from svll.pipeline import load_pipeline_config, run_pipeline
+    from svll.config.pipeline import read_pipeline_config
+    from svll.locks import lock_directory
 
-    cfg = load_pipeline_config(args.config, args.overrides)
     words = ["svll", "pipeline", "--config", args.config, *(["--from", args.from_step] if args.from_step else []),
              *args.overrides]
     command = " ".join(shlex.quote(w) for w in words)
-    run_pipeline(cfg, from_step=args.from_step, progress=not args.no_progress,
-                 echo=lambda line: print(line, flush=True), command=command)
+    # The run directory's lock before torch is imported: a second run on it refuses in a second, not after
+    # loading everything (run_pipeline's own lock is then this one).
+    with lock_directory(read_pipeline_config(args.config, args.overrides).output_dir, what="run directory",
+                        command=command):
+        from svll.pipeline import load_pipeline_config, run_pipeline
+
+        cfg = load_pipeline_config(args.config, args.overrides)
+        run_pipeline(cfg, from_step=args.from_step, progress=not args.no_progress,
+                     echo=lambda line: print(line, flush=True), command=command)
     return 0

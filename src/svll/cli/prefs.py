@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from svll.atomic import check_writable
 from svll.cli.common import add_field, config_from_args, leaf
 from svll.config.prefs import PrefsConfig
 from svll.data.records import HISTORY_ACTIONS
@@ -57,6 +58,7 @@ def run_prefs_build(args: argparse.Namespace) -> int:
     from svll.preferences import build_preferences, format_summary
 
     cfg = config_from_args(PrefsConfig, args, "svll prefs build")
+    check_writable(args.out, what="--out", directory=True)
     seed = cfg.seed or 0
     extra: dict[str, object] = {"split": cfg.split}
     if args.perturb_rate is not None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from svll.atomic import atomic_open, check_writable
 from svll.cli.common import image_size, leaf
 from svll.data.records import HISTORY_ACTIONS
 from svll.errors import SvllError
@@ -20,6 +21,7 @@ def _model_tiny(args: argparse.Namespace) -> int:
 
     if args.size not in TINY_SPECS:
         raise SvllError(f"unknown size {args.size!r}")
+    check_writable(args.out, what="--out", directory=True)
     out = save_tiny_model(args.out, size=args.size, seed=args.seed)
     model, _ = load_model_and_processor(out)
     print(f"tiny Qwen2.5-VL ({args.size}, seed {args.seed}, {count_parameters(model).trainable:,} parameters) saved to {out}")
@@ -30,6 +32,7 @@ def _data_convert(args: argparse.Namespace) -> int:
     from svll.data.embodied_reasoner import read_embodied_reasoner
     from svll.data.records import write_steps
 
+    check_writable(args.out, what="--out")
     result = read_embodied_reasoner(args.input, on_error=args.on_error, image_root=args.image_root)
     write_steps(result.steps, args.out)
     print(
@@ -98,15 +101,14 @@ def _sim_show(args: argparse.Namespace) -> int:
 
     if args.scale < 1:
         raise SvllError(f"--scale must be an integer >= 1, got {args.scale}")
+    check_writable(args.out, what="--out")
     category = args.category or category_for_seed(args.seed)
     episode = run_expert(make_instance(args.seed, category), perturb_rate=args.perturb_rate,
                          mistake_rate=args.mistake_rate)
     sheet = contact_sheet(episode, image_size=args.image_size, scale=args.scale, labels=args.labels)
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
-    sheet.save(tmp, format="PNG")
-    tmp.replace(out)
+    with atomic_open(out, "wb") as f:
+        sheet.save(f, format="PNG")
     print(f"{args.seed}-{category}: {episode.instance.task.instruction} ({len(episode.steps)} expert steps) -> {out}")
     return 0
 
@@ -114,6 +116,7 @@ def _sim_show(args: argparse.Namespace) -> int:
 def _export(args: argparse.Namespace) -> int:
     from svll.modeling.lora import merge_lora
 
+    check_writable(args.out, what="--out", directory=True)
     out = merge_lora(args.merge_lora, args.out)
     print(f"merged {args.merge_lora} into its base: {out}")
     return 0

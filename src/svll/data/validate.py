@@ -37,7 +37,68 @@ from svll.data.images import DEFAULT_MAX_IMAGE_PIXELS, check_image
 from svll.data.records import PreferencePair, Step, json_line, jsonl_lines
 from svll.errors import ActionParseError, DataError
 
-__all__ = ["DEFAULT_MAX_IMAGE_PIXELS", "ValidationReport", "check_image", "validate_file"]
+__all__ = ["DEFAULT_MAX_IMAGE_PIXELS", "FORMATS", "ValidationReport", "check_image", "detect_format", "validate_file"]
+
+FORMATS: dict[str, str] = {
+    "embodied-reasoner": "an Embodied-Reasoner training file (a JSON list of {messages, images} conversations)",
+    "embodied-reasoner-result": "an Embodied-Reasoner evaluator transcript (one result.json conversation)",
+    "embodied-reasoner-tasks": "an Embodied-Reasoner test-task file (task specs, no conversations)",
+    "steps": "step records JSONL (one {task, images, history, action} per line, as `svll data convert` writes)",
+    "pairs": "preference pairs JSONL (as `svll prefs build` writes)",
+    "tasks": "an svll task list (tasks.jsonl, as `svll sim generate` writes)",
+    "results": "an svll results file (as `svll eval --out` writes)",
+    "config": "a YAML config",
+}
+"""What :func:`detect_format` can tell a file is, each as a phrase for messages."""
+
+_SNIFF_BYTES = 1 << 20
+
+
+def detect_format(path: str | os.PathLike[str]) -> str | None:
+    """What a data file looks like, from its first record: a key of :data:`FORMATS`, or None (unknown).
+
+    Reads at most the first MiB (a multi-gigabyte Embodied-Reasoner file is not loaded), so an
+    error message can say "this looks like X" about any file a user passes where another is expected.
+    """
+    p = Path(path)
+    try:
+        if p.name.endswith(".gz"):
+            import gzip
+
+            with gzip.open(p, "rt", encoding="utf-8") as g:
+                text = g.read(_SNIFF_BYTES)
+        else:
+            with p.open(encoding="utf-8", errors="replace") as f:
+                text = f.read(_SNIFF_BYTES)
+    except (OSError, EOFError, UnicodeDecodeError):
+        return None
+    body = text.lstrip()
+    decoder = json.JSONDecoder()
+    first: Any = None
+    try:
+        if body.startswith("["):
+            rest = body[1:].lstrip()
+            first, _ = decoder.raw_decode(rest) if rest and rest[0] != "]" else (None, 0)
+            if isinstance(first, dict) and "messages" in first:
+                return "embodied-reasoner"
+            return "embodied-reasoner-tasks" if looks_like_task_file([first]) else None
+        if body.startswith("{"):
+            first, _ = decoder.raw_decode(body)
+    except ValueError:
+        return None
+    if not isinstance(first, dict):
+        return "config" if p.suffix in (".yaml", ".yml") else None
+    if str(first.get("schema", "")).startswith("svll.eval.results/"):
+        return "results"
+    if "messages" in first:
+        return "embodied-reasoner-result"
+    if "chosen" in first and "prompt" in first:
+        return "pairs"
+    if "action" in first and "images" in first:
+        return "steps"
+    if "task_id" in first and "instruction" in first:
+        return "tasks"
+    return None
 
 @dataclass
 class ValidationReport:
@@ -174,15 +235,7 @@ def _parse_pair(obj: Any) -> tuple[list[str], str]:
 
 
 def _sniff_jsonl(path: Path) -> str:
-    try:
-        with path.open(encoding="utf-8") as f:
-            for line in f:
-                if line.strip():
-                    obj = json.loads(line)
-                    return "pairs" if isinstance(obj, dict) and "chosen" in obj else "steps"
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-        pass
-    return "steps"
+    return "pairs" if detect_format(path) == "pairs" else "steps"
 
 
 def validate_file(

@@ -36,7 +36,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from svll.atomic import atomic_write_json
+from svll.atomic import atomic_write_json, write_with_fallback
 from svll.errors import DataError
 from svll.eval.episode_result import EpisodeResult
 from svll.eval.metrics import METRICS, summarize
@@ -85,8 +85,13 @@ def build_results(
 
 
 def write_results(results: dict[str, Any], path: str | os.PathLike[str]) -> Path:
-    """Write a results document atomically (:func:`svll.atomic.atomic_write_json`)."""
-    return atomic_write_json(path, results, indent=1)
+    """Write a results document atomically (:func:`svll.atomic.atomic_write_json`).
+
+    Raises:
+        OutputError: ``path`` could not be written (a full disk, an unwritable place): the results are
+            kept in the temporary folder (else the working directory) and the message says where.
+    """
+    return write_with_fallback(path, lambda p: atomic_write_json(p, results, indent=1), what="results")
 
 
 def read_results(path: str | os.PathLike[str]) -> dict[str, Any]:

@@ -36,7 +36,7 @@ from trl.trainer.utils import use_adapter
 
 from svll.config import Stage3Config, load_saved_config, save_config
 from svll.data.records import PreferencePair, read_pairs
-from svll.errors import SvllError
+from svll.errors import DataError, SvllError
 from svll.losses import BiasDPOLoss
 from svll.modeling import freeze_vision_encoder, load_model_and_processor
 from svll.modeling.collate import PreferenceCollator, SharedPreferenceCollator, StepEncoder
@@ -311,12 +311,27 @@ def resolve_history(cfg: Stage3Config) -> tuple[str, int | None, str | None]:
 
 def load_pairs(cfg: Stage3Config) -> list[PreferencePair]:
     """The preference pairs of ``cfg.data.train_file`` (errors name the file, record and field)."""
-    pairs = read_pairs(cfg.data.train_file)
+    try:
+        pairs = read_pairs(cfg.data.train_file)
+    except DataError as exc:
+        raise _not_pairs(cfg.data.train_file) or exc from None
     if cfg.data.max_samples is not None:
         pairs = pairs[: cfg.data.max_samples]
     if not pairs:
         raise SvllError(f"{cfg.data.train_file}: no preference pairs")
     return pairs
+
+
+def _not_pairs(path: str) -> DataError | None:
+    """The error for a data.train_file that is some other svll or Embodied-Reasoner file, or None."""
+    from svll.data.validate import FORMATS, detect_format
+
+    kind = detect_format(path)
+    if kind is None or kind == "pairs":
+        return None
+    return DataError(f"this looks like {FORMATS[kind]}, not preference pairs: Stage 3 (data.train_file) trains on "
+                     "preference pairs JSONL, which `svll prefs build --out DIR` writes as DIR/pairs.jsonl "
+                     "(the pipeline's prefs step: RUN/prefs/pairs.jsonl)", file=path)
 
 
 @dataclass

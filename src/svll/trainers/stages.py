@@ -10,7 +10,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from svll.atomic import DISK_ERRNOS
 from svll.config.stages import StageConfig
+from svll.errors import OutputError
 from svll.locks import lock_directory
 
 __all__ = ["STAGE_RUNNERS", "checkpoint_problem", "drop_incomplete_checkpoints", "run_stage"]
@@ -45,6 +47,8 @@ def run_stage(cfg: StageConfig, *, progress: bool = True) -> Any:
 
     Raises:
         DirectoryLocked: another process is writing ``output_dir``.
+        OutputError: a save failed for want of room (a full disk): the message names the file and the
+            last whole checkpoint, which stays (a half-saved one is removed).
     """
     with lock_directory(cfg.output_dir, what="output_dir"):
         if cfg.train.resume and drop_incomplete_checkpoints(cfg.output_dir) and not any(
@@ -52,7 +56,23 @@ def run_stage(cfg: StageConfig, *, progress: bool = True) -> Any:
             log.warning("%s: no whole checkpoint left: training from the start", cfg.output_dir)
             cfg = cfg.model_copy(deep=True)
             cfg.train.resume = False
-        return STAGE_RUNNERS[cfg.stage](cfg, progress)
+        try:
+            return STAGE_RUNNERS[cfg.stage](cfg, progress)
+        except OSError as exc:
+            if isinstance(exc, OutputError) or exc.errno not in DISK_ERRNOS:
+                raise
+            raise _save_failed(cfg.output_dir, exc) from None
+
+
+def _save_failed(output_dir: str, exc: OSError) -> OutputError:
+    """A checkpoint or model save that the disk refused: the half-saved checkpoint goes, the last whole one stays."""
+    drop_incomplete_checkpoints(output_dir)
+    whole = sorted((p for p in Path(output_dir).glob("checkpoint-*") if p.is_dir()),
+                   key=lambda p: int(p.name.rpartition("-")[2]) if p.name.rpartition("-")[2].isdigit() else -1)
+    what = exc.filename or f"a checkpoint or the model in {output_dir}"
+    kept = (f"the last whole checkpoint, {whole[-1]}, is kept (continue with --resume once there is room)"
+            if whole else "no whole checkpoint had been saved before it")
+    return OutputError(f"could not write {what}: {exc.strerror or exc}; {kept}")
 
 
 CHECKPOINT_LAST_FILE = "trainer_state.json"
