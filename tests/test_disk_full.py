@@ -134,6 +134,7 @@ def test_results_nowhere_to_keep(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     _no_tmp(tmp_path)
 
 
+@pytest.mark.slow
 def test_checkpoints(tiny_model_dir: Path, tmp_path: Path) -> None:
     """The disk fills while the second checkpoint is saved: the first stays whole, the half-saved one goes."""
     import transformers.modeling_utils as mu

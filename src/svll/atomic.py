@@ -25,7 +25,7 @@ from typing import IO, Any
 from svll.errors import OutputError
 
 __all__ = ["atomic_open", "atomic_write_bytes", "atomic_write_json", "atomic_write_text", "check_writable",
-           "write_failed", "write_with_fallback"]
+           "remove_temporary_files", "write_failed", "write_with_fallback"]
 
 DISK_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO, errno.EROFS})
 """Errors of a write itself (full disk, quota, read-only filesystem): the block of :func:`atomic_open`
@@ -155,6 +155,30 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "w") -> Iterator[IO[An
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _is_temporary(name: str) -> bool:
+    """``.NAME.XXXXXXXX.tmp``: what :func:`atomic_open` and :func:`check_writable` name their temporary files."""
+    if not (name.startswith(".") and name.endswith(".tmp")):
+        return False
+    stem = name[1:-4]
+    return "." in stem and len(stem.rpartition(".")[2]) == 8
+
+
+def remove_temporary_files(folder: str | os.PathLike[str]) -> list[Path]:
+    """Remove the temporary files that writers killed mid-write left anywhere under ``folder``; returns them.
+
+    Only for a folder no other process is writing (one the caller holds the lock of, :mod:`svll.locks`):
+    another writer's temporary file would go from under it.
+    """
+    removed = []
+    for root, _, files in os.walk(folder):
+        for name in files:
+            if _is_temporary(name):
+                path = Path(root) / name
+                path.unlink(missing_ok=True)
+                removed.append(path)
+    return removed
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:

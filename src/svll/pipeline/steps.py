@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from svll.atomic import atomic_write_json
+from svll.atomic import atomic_write_json, remove_temporary_files
 
 __all__ = [
     "LATER_DEFAULTS",
@@ -194,6 +194,7 @@ class StepRunner:
         start = time.perf_counter()
         root = self.layout.root
         root.mkdir(parents=True, exist_ok=True)
+        remove_temporary_files(root)  # what a run killed mid-write left (the caller holds the run's lock)
         if from_step is not None:
             for name in names[names.index(from_step):]:
                 self.layout.marker(name).unlink(missing_ok=True)

@@ -34,7 +34,7 @@ from typing import Any
 from PIL import Image, ImageDraw
 
 from svll.actions import FEEDBACK_TAG, HISTORY_ACTIONS, IMAGE_TAG, HistoryActions, to_embodied_reasoner
-from svll.atomic import atomic_write_bytes
+from svll.atomic import atomic_write_bytes, remove_temporary_files
 from svll.locks import lock_directory
 from svll.progress import progress_bar
 from svll.sim.episode import ExpertEpisode, ExpertStep, make_instance, run_expert
@@ -275,6 +275,7 @@ def generate_dataset(
     seeds = split_seeds(split, seed, episodes)
     out = Path(out_dir)
     with lock_directory(out, what="dataset folder"):
+        remove_temporary_files(out)  # a generator killed mid-write left them
         settings = dict(split=split, seed=seed, episodes=episodes, size=list(size), labels=labels,
                         categories=list(categories), perturb_rate=perturb_rate)
         if mistake_rate:

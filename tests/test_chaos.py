@@ -1,0 +1,150 @@
+"""Chaos: the tiny pipeline killed with SIGKILL at 20 seeded random moments and restarted each time ends
+with the run directory of an uninterrupted run (slow).
+
+The moments are spread over every step: kill ``i`` waits for its step to start (its ``running`` or
+``resuming`` line) and then a random part of that step's uninterrupted duration, so it lands inside
+data generation, training (before, during and after a checkpoint), the preference rollouts, the
+evaluations and the report writing. After the last kill the pipeline runs to its end. Then the
+results JSONs and the report's tables must equal the uninterrupted run's (less timings, dates and the
+run directory's own path), and nothing may be partial: no ``*.tmp``, no JSONL line that does not
+parse, no checkpoint without its trainer state or a shard, no lock left.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIG = "configs/tiny/pipeline.yaml"
+KILLS = 20
+SEED = 0
+TIMING_KEYS = {"created", "seconds"}
+"""Fields that only say when or how fast (the results' ``created``, ``config.seconds``)."""
+
+pytestmark = pytest.mark.slow
+
+
+def _command(run: Path) -> list[str]:
+    return [sys.executable, "-m", "svll.cli", "pipeline", "--config", CONFIG, f"output_dir={run}", "--no-progress"]
+
+
+def _env() -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k != "SVLL_HELD_LOCKS"}
+    return {**env, "PYTHONPATH": str(REPO / "src"), "HF_HUB_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false"}
+
+
+_STEP_LINE = re.compile(r"^\[\s*\d+/\d+\] (\S+)\s+(running|resuming)")
+
+
+def _run_and_kill(run: Path, step: str | None, delay: float) -> tuple[int, bool, list[str]]:
+    """Run the pipeline; once ``step`` starts, SIGKILL it ``delay`` s later. Returns (rc, killed, output)."""
+    proc = subprocess.Popen(_command(run), cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    killed = threading.Event()
+
+    def kill() -> None:
+        if proc.poll() is None:
+            killed.set()
+            proc.send_signal(signal.SIGKILL)
+
+    timer: threading.Timer | None = None
+    lines = []
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        lines.append(line)
+        m = _STEP_LINE.match(line)
+        if timer is None and step is not None and m and m.group(1) == step:
+            timer = threading.Timer(delay, kill)
+            timer.start()
+    rc = proc.wait(timeout=600)
+    if timer is not None:
+        timer.cancel()
+    return rc, killed.is_set(), lines
+
+
+def _normalized(obj: Any, run: Path) -> Any:
+    if isinstance(obj, dict):
+        return {k: _normalized(v, run) for k, v in obj.items() if k not in TIMING_KEYS}
+    if isinstance(obj, list):
+        return [_normalized(v, run) for v in obj]
+    return obj.replace(str(run), "RUN") if isinstance(obj, str) else obj
+
+
+def _tables(report: Path, run: Path) -> list[str]:
+    rows = [line.replace(str(run), "RUN") for line in report.read_text(encoding="utf-8").splitlines()
+            if line.startswith("|")]
+    return [re.sub(r"\| (\d+m\d\ds|\d+(\.\d+)?s) \|", "| TIME |", r) for r in rows]  # a step's duration
+
+
+def _partial_files(run: Path) -> list[str]:
+    from svll.locks import LOCK_FILENAME
+    from svll.trainers.stages import checkpoint_problem
+
+    bad = [f"{p}: temporary file" for p in run.rglob("*.tmp")]
+    bad += [f"{p}: lock left" for p in run.rglob(LOCK_FILENAME)]
+    for p in run.rglob("*.jsonl"):
+        text = p.read_text(encoding="utf-8")
+        if text and not text.endswith("\n"):
+            bad.append(f"{p}: last line unterminated")
+        for i, line in enumerate(text.splitlines()):
+            try:
+                json.loads(line)
+            except ValueError:
+                bad.append(f"{p}: line {i} is not JSON")
+    for p in run.rglob("*.json"):
+        try:
+            json.loads(p.read_text(encoding="utf-8"))
+        except ValueError:
+            bad.append(f"{p}: not JSON")
+    for ckpt in run.rglob("checkpoint-*"):
+        if ckpt.is_dir() and (why := checkpoint_problem(ckpt)):
+            bad.append(f"{ckpt}: {why}")
+    return bad
+
+
+def test_twenty_kills_all_recovered(tmp_path: Path) -> None:
+    t0 = time.perf_counter()
+    ref = tmp_path / "ref"
+    rc, _, out = _run_and_kill(ref, None, 0.0)
+    assert rc == 0, "".join(out[-40:])
+    seconds = {p.name.split(".")[0]: float(json.loads(p.read_text())["seconds"])
+               for p in (ref / "steps").glob("*.done.json")}
+    steps = [m.group(1) for line in out if (m := _STEP_LINE.match(line))]
+    assert len(steps) == len(seconds) == 18
+
+    # One kill in every step, the two left over in two training stages; in the pipeline's order.
+    rng = random.Random(SEED)
+    extra = rng.sample(["stage1", "stage2", "direct_stage2", "stage3"], KILLS - len(steps))
+    plan = [(s, rng.uniform(0.0, max(seconds[s], 0.05))) for s in sorted(steps + extra, key=steps.index)]
+    run = tmp_path / "run"
+    log = []
+    for step, delay in plan:
+        rc, killed, out = _run_and_kill(run, step, delay)
+        log.append(f"{step} +{delay:.2f}s: {'killed' if killed else f'exit {rc}'}")
+        assert killed or rc == 0, "".join(out[-40:])
+        assert not any("Traceback" in line for line in out), "".join(out[-60:])
+    rc, _, out = _run_and_kill(run, None, 0.0)
+    assert rc == 0 and not any("Traceback" in line for line in out), "".join(out[-60:])
+    n_killed = sum(entry.endswith("killed") for entry in log)
+    print(f"\nchaos: {n_killed} of {len(plan)} runs killed, all recovered; {time.perf_counter() - t0:.0f}s in all\n  "
+          + "\n  ".join(log))
+    assert n_killed >= KILLS - 2, log  # a kill can only miss when its step and the rest finish within the delay
+
+    assert _partial_files(run) == []
+    for path in sorted((ref / "eval").glob("*.json")):
+        assert _normalized(json.loads((run / "eval" / path.name).read_text()), run) == \
+            _normalized(json.loads(path.read_text()), ref), path.name
+    assert sorted(p.name for p in (run / "eval").glob("*.json")) == sorted(p.name for p in (ref / "eval").glob("*.json"))
+    assert _tables(run / "report.md", run) == _tables(ref / "report.md", ref)
