@@ -45,11 +45,13 @@ def _env() -> dict[str, str]:
     return {**env, "PYTHONPATH": str(REPO / "src"), "HF_HUB_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false"}
 
 
-_STEP_LINE = re.compile(r"^\[\s*\d+/\d+\] (\S+)\s+(running|resuming)")
+_STEP_LINE = re.compile(r"^\[\s*\d+/\d+\] (\S+)\s+(running|resuming|finished)")
 
 
-def _run_and_kill(run: Path, step: str | None, delay: float) -> tuple[int, bool, list[str]]:
-    """Run the pipeline; once ``step`` starts, SIGKILL it ``delay`` s later. Returns (rc, killed, output)."""
+def _run_and_kill(run: Path, step: str | None, delay: float, order: list[str] | None = None
+                  ) -> tuple[int, bool, list[str]]:
+    """Run the pipeline; once ``step`` (or the first step after it in ``order`` that runs) starts, SIGKILL it
+    ``delay`` s later, or as it finishes if that comes first. Returns (rc, killed, output)."""
     proc = subprocess.Popen(_command(run), cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
     killed = threading.Event()
@@ -60,14 +62,21 @@ def _run_and_kill(run: Path, step: str | None, delay: float) -> tuple[int, bool,
             proc.send_signal(signal.SIGKILL)
 
     timer: threading.Timer | None = None
+    target = None
     lines = []
     assert proc.stdout is not None
     for line in proc.stdout:
         lines.append(line)
         m = _STEP_LINE.match(line)
-        if timer is None and step is not None and m and m.group(1) == step:
+        if not m or step is None or order is None:
+            continue
+        if timer is None and m.group(2) != "finished" and order.index(m.group(1)) >= order.index(step):
+            target = m.group(1)
             timer = threading.Timer(delay, kill)
             timer.start()
+        elif timer is not None and m.group(2) == "finished" and m.group(1) == target and not killed.is_set():
+            timer.cancel()  # the step was quicker than this time: kill it as it ends, between its marker and the next
+            kill()
     rc = proc.wait(timeout=600)
     if timer is not None:
         timer.cancel()
@@ -121,7 +130,7 @@ def test_twenty_kills_all_recovered(tmp_path: Path) -> None:
     assert rc == 0, "".join(out[-40:])
     seconds = {p.name.split(".")[0]: float(json.loads(p.read_text())["seconds"])
                for p in (ref / "steps").glob("*.done.json")}
-    steps = [m.group(1) for line in out if (m := _STEP_LINE.match(line))]
+    steps = [m.group(1) for line in out if (m := _STEP_LINE.match(line)) and m.group(2) == "running"]
     assert len(steps) == len(seconds) == 18
 
     # One kill in every step, the two left over in two training stages; in the pipeline's order.
@@ -131,16 +140,18 @@ def test_twenty_kills_all_recovered(tmp_path: Path) -> None:
     run = tmp_path / "run"
     log = []
     for step, delay in plan:
-        rc, killed, out = _run_and_kill(run, step, delay)
-        log.append(f"{step} +{delay:.2f}s: {'killed' if killed else f'exit {rc}'}")
+        rc, killed, out = _run_and_kill(run, step, delay, steps)
+        last = [m.group(1, 2) for line in out if (m := _STEP_LINE.match(line))][-1:]
+        where = f"in {last[0][0]}" if last and last[0][1] != "finished" else f"after {last[0][0] if last else 'start'}"
+        log.append(f"{step} +{delay:.2f}s: {f'killed {where}' if killed else f'exit {rc}'}")
         assert killed or rc == 0, "".join(out[-40:])
         assert not any("Traceback" in line for line in out), "".join(out[-60:])
     rc, _, out = _run_and_kill(run, None, 0.0)
     assert rc == 0 and not any("Traceback" in line for line in out), "".join(out[-60:])
-    n_killed = sum(entry.endswith("killed") for entry in log)
+    n_killed = sum(": killed" in entry for entry in log)
     print(f"\nchaos: {n_killed} of {len(plan)} runs killed, all recovered; {time.perf_counter() - t0:.0f}s in all\n  "
           + "\n  ".join(log))
-    assert n_killed >= KILLS - 2, log  # a kill can only miss when its step and the rest finish within the delay
+    assert n_killed >= KILLS - 1, log  # only the report's kill can come too late, as the process exits
 
     assert _partial_files(run) == []
     for path in sorted((ref / "eval").glob("*.json")):
