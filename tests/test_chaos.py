@@ -94,7 +94,8 @@ def _normalized(obj: Any, run: Path) -> Any:
 def _tables(report: Path, run: Path) -> list[str]:
     rows = [line.replace(str(run), "RUN") for line in report.read_text(encoding="utf-8").splitlines()
             if line.startswith("|")]
-    return [re.sub(r"\| (\d+m\d\ds|\d+(\.\d+)?s) \|", "| TIME |", r) for r in rows]  # a step's duration
+    rows = [re.sub(r"\| (\d+m\d\ds|\d+(\.\d+)?s) \|", "| TIME |", r) for r in rows]  # a step's duration
+    return [re.sub(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\S*", "DATE", r) for r in rows]  # when it finished
 
 
 def _partial_files(run: Path) -> list[str]:
