@@ -28,6 +28,10 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = "configs/tiny/pipeline.yaml"
+CHECKPOINTS = ["stage1.overrides.train.save_steps=10", "stage2.overrides.train.save_steps=10",
+               "direct_stage2.overrides.train.save_steps=10", "stage3.overrides.train.save_steps=2"]
+"""A checkpoint halfway through each training stage (the tiny config saves only at the end), so a kill
+can land before, during and after one and the restart resumes from it."""
 KILLS = 20
 SEED = 0
 TIMING_KEYS = {"created", "seconds"}
@@ -37,7 +41,8 @@ pytestmark = pytest.mark.slow
 
 
 def _command(run: Path) -> list[str]:
-    return [sys.executable, "-m", "svll.cli", "pipeline", "--config", CONFIG, f"output_dir={run}", "--no-progress"]
+    return [sys.executable, "-m", "svll.cli", "pipeline", "--config", CONFIG, f"output_dir={run}", *CHECKPOINTS,
+            "--no-progress"]
 
 
 def _env() -> dict[str, str]:
@@ -51,15 +56,17 @@ _STEP_LINE = re.compile(r"^\[\s*\d+/\d+\] (\S+)\s+(running|resuming|finished)")
 def _run_and_kill(run: Path, step: str | None, delay: float, order: list[str] | None = None
                   ) -> tuple[int, bool, list[str]]:
     """Run the pipeline; once ``step`` (or the first step after it in ``order`` that runs) starts, SIGKILL it
-    ``delay`` s later, or as it finishes if that comes first. Returns (rc, killed, output)."""
+    ``delay`` s later, or as it finishes if that comes first. Returns (rc, where it was killed or None, output)."""
     proc = subprocess.Popen(_command(run), cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
     killed = threading.Event()
+    where = {"at": "start"}
 
     def kill() -> None:
         if proc.poll() is None:
             killed.set()
             proc.send_signal(signal.SIGKILL)
+            where["killed"] = where["at"]
 
     timer: threading.Timer | None = None
     target = None
@@ -68,6 +75,8 @@ def _run_and_kill(run: Path, step: str | None, delay: float, order: list[str] | 
     for line in proc.stdout:
         lines.append(line)
         m = _STEP_LINE.match(line)
+        if m:
+            where["at"] = f"in {m.group(1)}" if m.group(2) != "finished" else f"after {m.group(1)}"
         if not m or step is None or order is None:
             continue
         if timer is None and m.group(2) != "finished" and order.index(m.group(1)) >= order.index(step):
@@ -80,7 +89,7 @@ def _run_and_kill(run: Path, step: str | None, delay: float, order: list[str] | 
     rc = proc.wait(timeout=600)
     if timer is not None:
         timer.cancel()
-    return rc, killed.is_set(), lines
+    return rc, where.get("killed") if killed.is_set() else None, lines
 
 
 def _normalized(obj: Any, run: Path) -> Any:
@@ -137,21 +146,20 @@ def test_twenty_kills_all_recovered(tmp_path: Path) -> None:
     # One kill in every step, the two left over in two training stages; in the pipeline's order.
     rng = random.Random(SEED)
     extra = rng.sample(["stage1", "stage2", "direct_stage2", "stage3"], KILLS - len(steps))
-    plan = [(s, rng.uniform(0.0, max(seconds[s], 0.05))) for s in sorted(steps + extra, key=steps.index)]
+    plan = [(s, rng.uniform(0.0, 0.9 * max(seconds[s], 0.05))) for s in sorted(steps + extra, key=steps.index)]
     run = tmp_path / "run"
     log = []
     for step, delay in plan:
         rc, killed, out = _run_and_kill(run, step, delay, steps)
-        last = [m.group(1, 2) for line in out if (m := _STEP_LINE.match(line))][-1:]
-        where = f"in {last[0][0]}" if last and last[0][1] != "finished" else f"after {last[0][0] if last else 'start'}"
-        log.append(f"{step} +{delay:.2f}s: {f'killed {where}' if killed else f'exit {rc}'}")
+        log.append(f"{step} +{delay:.2f}s: {f'killed {killed}' if killed else f'exit {rc}'}")
         assert killed or rc == 0, "".join(out[-40:])
         assert not any("Traceback" in line for line in out), "".join(out[-60:])
     rc, _, out = _run_and_kill(run, None, 0.0)
     assert rc == 0 and not any("Traceback" in line for line in out), "".join(out[-60:])
     n_killed = sum(": killed" in entry for entry in log)
-    print(f"\nchaos: {n_killed} of {len(plan)} runs killed, all recovered; {time.perf_counter() - t0:.0f}s in all\n  "
-          + "\n  ".join(log))
+    resumed = (run / "pipeline.log").read_text(encoding="utf-8").count("resuming from its checkpoint")
+    print(f"\nchaos: {n_killed} of {len(plan)} runs killed, all recovered ({resumed} training stages resumed from a "
+          f"checkpoint); {time.perf_counter() - t0:.0f}s in all\n  " + "\n  ".join(log))
     assert n_killed >= KILLS - 1, log  # only the report's kill can come too late, as the process exits
 
     assert _partial_files(run) == []
