@@ -92,7 +92,7 @@ def detect_format(path: str | os.PathLike[str]) -> str | None:
         return "results"
     if "messages" in first:
         return "embodied-reasoner-result"
-    if "chosen" in first and "prompt" in first:
+    if "chosen" in first:
         return "pairs"
     if "action" in first and "images" in first:
         return "steps"
