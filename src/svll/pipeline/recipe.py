@@ -54,6 +54,7 @@ from svll.config.overrides import expand_dotted, has_dotted, merge, read_yaml, s
 from svll.config.pipeline import ROWS, STEPS, PipelineConfig, Row, read_pipeline_config
 from svll.config.stages import STAGE_CONFIGS, StageConfig
 from svll.errors import ConfigError, SvllError
+from svll.locks import lock_directory
 from svll.pipeline.jobs import ParallelStepRunner
 from svll.pipeline.report import COMPARISONS_FILENAME
 from svll.pipeline.steps import PipelineResult, PipelineStep, RunLayout, WorkerSpec
@@ -420,4 +421,7 @@ def run_pipeline(cfg: PipelineConfig, *, from_step: str | None = None, progress:
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
     for warning in config_warnings(cfg):
         echo(f"svll pipeline: warning: {warning}")
-    return Pipeline(cfg, progress=progress, echo=echo, command=command).run(from_step)
+    pipeline = Pipeline(cfg, progress=progress, echo=echo, command=command)
+    # The run directory is locked for the whole run: its stages (in this process or a worker) share the lock.
+    with lock_directory(cfg.output_dir, what="run directory", command=command):
+        return pipeline.run(from_step)

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from svll.atomic import atomic_write_json
+from svll.atomic import atomic_write_json, remove_temporary_files
 from svll.errors import SvllError
 
 __all__ = [
@@ -148,7 +148,9 @@ def _remove(path: Path) -> None:
 
 
 def _has_checkpoint(out: Path) -> bool:
-    return out.is_dir() and any(p.is_dir() for p in out.glob("checkpoint-*"))
+    from svll.trainers.stages import checkpoint_problem
+
+    return out.is_dir() and any(p.is_dir() and checkpoint_problem(p) is None for p in out.glob("checkpoint-*"))
 
 
 class StepError(SvllError):
@@ -263,6 +265,7 @@ class StepRunner:
         start = time.perf_counter()
         root = self.layout.root
         root.mkdir(parents=True, exist_ok=True)
+        remove_temporary_files(root)  # what a run killed mid-write left (the caller holds the run's lock)
         if from_step is not None:
             for name in names[names.index(from_step):]:
                 self.layout.marker(name).unlink(missing_ok=True)
