@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from svll.config import load_saved_config
 from svll.errors import ConfigError, SvllError
 from svll.pipeline import (
     ROWS,
@@ -343,3 +344,56 @@ def test_eval_protocol_and_observe_frames_settings(tmp_path):
         steps("eval.protocol=ER")
     with pytest.raises(ConfigError, match="observe_frames"):
         steps("eval.observe_frames=4")
+
+
+def test_preference_rounds_roll_out_stage3_and_train_its_adapter_further(mini_run) -> None:
+    """prefs.rounds=1 over a finished run: only the round's steps (and the report) run; a row per round."""
+    out, _, _ = mini_run
+    _run(_mini(out))
+    cfg = _mini(out, "prefs.rounds=1", "prefs.premature_termination=true")
+    pipeline = Pipeline(cfg)
+    names = [s.name for s in pipeline.steps]
+    assert names[names.index("stage3") + 1 : names.index("stage3") + 3] == ["prefs_round2", "stage3_round2"]
+    assert pipeline.rows[pipeline.rows.index("stage3") + 1] == "stage3_round2"
+    status = _status(_run(cfg))
+    # The extension changes the pairs of round 1 too (prefs.premature_termination), so prefs reruns...
+    assert status["stage2"] == "skipped" and status["prefs"] == "ran"
+    assert all(status[s] == "ran" for s in ("prefs_round2", "stage3_round2", "eval_stage3_round2", "report"))
+    summary = json.loads((out / "prefs_round2" / "summary.json").read_text())
+    assert summary["policy"] == f"hf:{out / 'stage3'}" and "premature_termination" in summary["by_type"]
+    saved = load_saved_config(out / "stage3_round2")
+    assert saved["lora"]["init_adapter"] == str(out / "stage3")
+    assert saved["model"]["name_or_path"] == str(out / "stage2")  # the same frozen reference
+    doc = json.loads((out / "eval" / "stage3_round2.json").read_text())
+    assert doc["label"] == "SVLL-Stage 3, round 2" and "premature_termination" in doc
+    report = (out / "report.md").read_text()
+    assert "## Preference rounds (svll extension)" in report
+    assert "| 1 | SVLL-Stage 2 |" in report and "| 2 | SVLL-Stage 3 |" in report
+    assert "Preference round 2 vs round 1" in report and "| SVLL-Stage 3, round 2 | 4 |" in report
+    assert "premature end (%)" in report
+    assert _status(_run(cfg))["stage3_round2"] == "skipped"
+
+
+def test_rounds_and_the_extension_keys_leave_earlier_fingerprints_as_before(tmp_path):
+    """prefs.rounds, prefs.premature_termination and stage3.lora.init_adapter at their defaults hash as before."""
+    from svll.pipeline import fingerprint
+
+    def steps(*extra):
+        return {s.name: s for s in Pipeline(load_pipeline_config(TINY, [f"output_dir={tmp_path}", *extra]),
+                                            progress=False, echo=lambda _: None).steps}
+
+    plain = steps()
+    prefs_before = {k: v for k, v in plain["prefs"].config.items() if k != "premature_termination"}
+    assert "rounds" not in plain["prefs"].config
+    assert fingerprint("prefs", plain["prefs"].config, {}) == fingerprint("prefs", prefs_before, {})
+    stage3 = plain["stage3"].config
+    stage3_before = {**stage3, "lora": {k: v for k, v in stage3["lora"].items() if k != "init_adapter"}}
+    assert fingerprint("stage3", stage3, {}) == fingerprint("stage3", stage3_before, {})
+    rounds = steps("prefs.rounds=2")
+    assert rounds["prefs"].config == plain["prefs"].config and rounds["stage3"].config == stage3
+    assert [n for n in rounds if "round" in n] == ["prefs_round2", "stage3_round2", "prefs_round3", "stage3_round3",
+                                                   "eval_stage3_round2", "eval_stage3_round3"]
+    assert rounds["prefs_round3"].config["seed"] == rounds["prefs_round2"].config["seed"] + rounds["prefs"].config["episodes"]
+    assert rounds["stage3_round3"].deps == ("stage2", "prefs_round3", "stage3_round2")
+    assert fingerprint("prefs", steps("prefs.premature_termination=true")["prefs"].config, {}) != \
+        fingerprint("prefs", plain["prefs"].config, {})

@@ -236,3 +236,37 @@ def test_rollouts_follow_the_history_setting(tmp_path: Path) -> None:
     assert [h[1:] for h in at_2["attempted"]] == at_2["executed"]
     with pytest.raises(ValidationError, match="history_actions"):
         PrefsConfig(history_actions="all")
+
+
+class EndsEarly(Scripted):
+    """Acts as the expert, except that at step ``k`` it says TaskCompleted() (the goal never holds that early)."""
+
+    def act(self, inputs):
+        out = []
+        for inp in inputs:
+            if inp.step == self.k and not inp.oracle.goal_satisfied:
+                self.committed.append((inp.episode_id, inp.step, "premature_termination", inp.oracle.expert_action,
+                                       "TaskCompleted()"))
+                out.append("TaskCompleted()")
+            else:
+                out.append(inp.oracle.expert_action)
+        return out
+
+
+def test_premature_termination_is_an_extension_one_key_away(tmp_path: Path) -> None:
+    """The paper's four types never pair a premature TaskCompleted(); prefs.premature_termination does."""
+    paper = build_preferences(EndsEarly(1), _env, _tasks(8), tmp_path / "paper", _opts(target_pairs=1000))
+    assert paper.pairs == [] and "premature_termination" not in paper.summary["by_type"]
+    policy = EndsEarly(1)
+    ext = build_preferences(policy, _env, _tasks(8), tmp_path / "ext",
+                            _opts(target_pairs=1000, premature_termination=True))
+    assert policy.committed and sorted(_key(p) for p in ext.pairs) == sorted(policy.committed)
+    assert ext.summary["types"][-1] == "premature_termination"
+    assert ext.summary["policy_violations"]["premature_termination"] == len(policy.committed)
+    assert ext.summary["policy_violation_rate"] == 0.0  # the paper's four types only
+    # Counterfactually: TaskCompleted() wherever the goal does not hold; the cap is target / 5.
+    cf = build_preferences(EndsEarly(99), _env, _tasks(8), tmp_path / "cf",
+                           _opts(target_pairs=10, premature_termination=True, counterfactual=True))
+    assert cf.summary["max_per_type"] == 2
+    assert cf.summary["by_type"]["premature_termination"]["counterfactual"] == 2
+    assert all(p.rejected == "TaskCompleted()" for p in cf.pairs if p.violation == "premature_termination")

@@ -13,6 +13,9 @@ it (images, task, history), ``chosen`` = the expert's action, ``rejected`` = the
   rollouts stop at the target count or the episode budget.
 - ``include_invalid`` also records sampled actions that parse but do not execute, typed
   ``invalid_action`` (off by default: the paper's pairs are the four types).
+- ``premature_termination`` (an svll EXTENSION, off by default) also keeps a sampled ``TaskCompleted()``
+  before the goal holds, typed ``premature_termination``: the mirror image of the paper's failure to
+  terminate, whose pairs teach the model to say it and may teach it to say it too early.
 - ``counterfactual`` fills the types the policy never committed from expert states (a Navigate where
   the expert picks, and so on), marked ``source="counterfactual"``, so the final mix is reported,
   never hidden.
@@ -41,9 +44,22 @@ from svll.envs.base import Env, EnvTask, Oracle
 from svll.errors import SvllError
 from svll.eval.policies.base import Policy, PolicyInput
 from svll.eval.runner import DEFAULT_STEP_LIMITS, run_episodes
-from svll.eval.violations import VIOLATION_PRIORITY, classify_violation
+from svll.eval.violations import (
+    PREMATURE_TERMINATION,
+    VIOLATION_PRIORITY,
+    classify_violation,
+    premature_termination,
+)
 
-__all__ = ["INVALID_ACTION", "PrefsConfig", "PrefsResult", "build_preferences", "counterfactual_action"]
+__all__ = [
+    "INVALID_ACTION",
+    "PREMATURE_TERMINATION",
+    "PrefsConfig",
+    "PrefsResult",
+    "build_preferences",
+    "counterfactual_action",
+    "pair_types",
+]
 
 INVALID_ACTION = "invalid_action"
 
@@ -128,6 +144,8 @@ class _Collector:
         parsed = parse_action_lenient(text, inp.known_objects)
         action = parsed.text if parsed is not None else None
         violation = classify_violation(oracle, action)
+        if violation is None and self.options.premature_termination and premature_termination(oracle, action):
+            violation = PREMATURE_TERMINATION
         if violation is not None and action is not None:
             self.committed[violation] += 1
             self.add(inp, expert, action, violation, self.source)
@@ -144,10 +162,13 @@ def counterfactual_action(
 ) -> str | None:
     """An action that commits ``violation`` in the state ``oracle`` describes, or ``None`` if none can.
 
-    Candidates are ``Navigate(X)`` over the places already visited (from ``history``: real receptacles of
+    ``premature_termination`` (svll extension): ``TaskCompleted()`` wherever the goal does not hold yet.
+    Otherwise candidates are ``Navigate(X)`` over the places already visited (from ``history``: real receptacles of
     this scene, so the pair looks like a plausible slip), else over every known type, plus ``Observe()``;
     those the violation rules type as ``violation`` are eligible, and one is drawn with ``rng``.
     """
+    if violation == PREMATURE_TERMINATION:
+        return "TaskCompleted()" if premature_termination(oracle, "TaskCompleted()") else None
     visited = sorted({a[len("Navigate(") : -1] for a in history if a.startswith("Navigate(")})
     for pool in (visited, sorted(known_objects)):
         candidates = [f"Navigate({t})" for t in pool] + ["Observe()"]
@@ -155,6 +176,12 @@ def counterfactual_action(
         if eligible:
             return rng.choice(eligible)
     return None
+
+
+def pair_types(config: PrefsConfig) -> tuple[str, ...]:
+    """The violation types pairs are kept for: the paper's four (priority order), then the svll extension
+    ``premature_termination`` when ``config.premature_termination`` is on."""
+    return VIOLATION_PRIORITY + ((PREMATURE_TERMINATION,) if config.premature_termination else ())
 
 
 def _rollout(
@@ -214,8 +241,9 @@ def build_preferences(
     opts = config or PrefsConfig()
     seed = opts.seed or 0
     history = opts.history_actions or "attempted"
-    kinds = VIOLATION_PRIORITY + ((INVALID_ACTION,) if opts.include_invalid else ())
-    cap = opts.max_per_type if opts.max_per_type is not None else math.ceil(opts.target_pairs / len(VIOLATION_PRIORITY))
+    typed = pair_types(opts)
+    kinds = typed + ((INVALID_ACTION,) if opts.include_invalid else ())
+    cap = opts.max_per_type if opts.max_per_type is not None else math.ceil(opts.target_pairs / len(typed))
     out = Path(out_dir)
     limits = dict(DEFAULT_STEP_LIMITS if step_limits is None else step_limits)
     hook = _Collector(_ImageStore(out / "images"), opts, cap, seed=seed)
@@ -227,7 +255,7 @@ def build_preferences(
         from svll.eval.policies.simple import ExpertPolicy
 
         def wanted(oracle: Oracle) -> list[str]:
-            return [k for k in VIOLATION_PRIORITY if hook.kept[k] < cap]
+            return [k for k in typed if hook.kept[k] < cap]
 
         hook.wanted = wanted
         cf_opts = opts.model_copy(update={"include_invalid": False})
@@ -252,8 +280,11 @@ def build_preferences(
         "episodes": episodes,
         "counterfactual_episodes": counterfactual_episodes,
         "policy_actions": rollout_actions,
-        "policy_violations": {k: committed.get(k, 0) for k in VIOLATION_PRIORITY},
-        "policy_violation_rate": (sum(committed.values()) / rollout_actions) if rollout_actions else 0.0,
+        "policy_violations": {k: committed.get(k, 0) for k in typed},
+        # The paper's four types only (comparable whether or not the extension is on).
+        "policy_violation_rate": (sum(committed.get(k, 0) for k in VIOLATION_PRIORITY) / rollout_actions
+                                  if rollout_actions else 0.0),
+        "types": list(typed),
         "dropped": dict(sorted(hook.dropped.items())),
     }
     atomic_write_json(out / "summary.json", summary)
@@ -266,25 +297,12 @@ def _score_rejected(policy: Policy, pairs: list[PreferencePair]) -> None:
     encoder = getattr(policy, "encoder", None)
     if model is None or encoder is None or not pairs:
         return
-    import torch
+    from svll.eval.offline import action_logps
 
-    from svll.modeling.collate import SFTCollator
-    from svll.modeling.logprobs import token_logps
-
-    collate = SFTCollator(encoder)
-    device = next(model.parameters()).device
-    with torch.no_grad():
-        for start in range(0, len(pairs), 8):
-            chunk = pairs[start : start + 8]
-            steps = [Step(p.prompt.episode_id, p.prompt.step, p.prompt.task, p.prompt.images, p.prompt.history,
-                          p.rejected) for p in chunk]
-            batch = {k: v.to(device) for k, v in collate(steps).items()}
-            labels = batch.pop("labels")
-            logits = model(**batch, use_cache=False).logits[:, :-1]
-            targets = labels[:, 1:]
-            logps = token_logps(logits, targets.clamp(min=0), targets != -100)
-            for p, value in zip(chunk, logps.sum(dim=1).tolist()):
-                p.policy_logp = float(value)
+    steps = [Step(p.prompt.episode_id, p.prompt.step, p.prompt.task, p.prompt.images, p.prompt.history, p.rejected)
+             for p in pairs]
+    for p, value in zip(pairs, action_logps(model, encoder, steps, batch_size=8)):
+        p.policy_logp = value
 
 
 def format_summary(summary: dict[str, Any]) -> str:

@@ -188,3 +188,23 @@ def test_generic_task_file_errors_name_the_line(tmp_path):
     path.write_text('{"task_id": "a", "instruction": "x", "category": "search", "expert_length": 3}\n')
     [task] = read_tasks(str(path))
     assert task.expert_length == 3 and task.spec == {}
+
+
+def test_premature_termination_rate_and_paired_success():
+    from svll.eval.metrics import paired_success, premature_termination_rate, sign_test
+
+    early = _ep("search", ["Navigate(A)", "TaskCompleted()"], [True, True], [None, None], success=False, expert=2)
+    late = _ep("search", ["Navigate(A)"] * 3, [True] * 3, [None] * 3, success=False, expert=2)
+    won = _ep("manipulation", ["Pick(X)", "TaskCompleted()"], [True, True], [None, None], success=True, expert=2)
+    rate = premature_termination_rate([early, late, won])
+    assert (rate.value, rate.n, rate.unit) == (pytest.approx(1 / 3), 3, "episodes")
+    assert summarize([early, late, won])["premature_termination"]["value"] == pytest.approx(1 / 3)
+    # Exact two-sided sign test, by hand: 6 wins, 3 losses -> 2 * P(X <= 3 | n=9) = 2 * 130 / 512.
+    assert sign_test(6, 3) == pytest.approx(2 * 130 / 512)
+    assert sign_test(0, 0) == 1.0 and sign_test(5, 5) == 1.0 and sign_test(0, 10) == pytest.approx(2 / 1024)
+    a = [EpisodeResult(task_id=str(i), task="t", category="search", success=s) for i, s in enumerate([1, 1, 0, 1])]
+    b = [EpisodeResult(task_id=str(i), task="t", category="search", success=s) for i, s in enumerate([0, 1, 1, 0])]
+    got = paired_success(a, b)
+    assert (got.n, got.wins, got.losses) == (4, 2, 1) and got.p_value == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="share no task"):
+        paired_success(a, [EpisodeResult(task_id="x", task="t", category="search")])

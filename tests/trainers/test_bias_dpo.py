@@ -16,6 +16,7 @@ from trl import DPOTrainer
 from svll import bias_dpo_loss
 from svll.config import load_config, load_saved_config
 from svll.data.records import read_pairs
+from svll.errors import SvllError
 from svll.modeling import load_model_and_processor
 from svll.modeling.collate import PreferenceCollator, SharedPreferenceCollator, StepEncoder
 from svll.modeling.lora import LANGUAGE_MODEL_LINEARS, build_lora_config, merge_lora
@@ -208,3 +209,28 @@ def test_shared_cost_paths_train_like_trls_rows(trained, tiny_model_dir, tmp_pat
             assert torch.allclose(p, fast[n], atol=1e-5), n
     assert isinstance(setup.trainer.data_collator, SharedPreferenceCollator)
     assert setup.trainer.image_cache is not None and setup.trainer.image_cache.hits > 0
+
+
+def test_a_preference_round_continues_the_adapter_against_the_same_reference(trained, tiny_model_dir, tmp_path):
+    """lora.init_adapter: the round starts from the saved adapter's weights, the reference stays the base."""
+    from peft.utils import load_peft_weights
+
+    setup, _, out = trained
+    fresh = build_stage3(_cfg(tiny_model_dir, tmp_path / "fresh"), progress=False)
+    cont = build_stage3(_cfg(tiny_model_dir, tmp_path / "round2", f"lora.init_adapter={out}", "lora.r=2"),
+                        progress=False)
+    saved = load_peft_weights(str(out))
+    params = dict(cont.trainer.model.named_parameters())
+    for key, value in saved.items():
+        name = key.replace(".lora_A.weight", ".lora_A.default.weight").replace(".lora_B.weight", ".lora_B.default.weight")
+        assert torch.equal(params[name].detach(), value), name  # the saved rank (8), not lora.r=2
+    # Same frozen reference (the base, adapter off) as a fresh Stage 3 on the same pairs.
+    for col in ("ref_chosen_logps", "ref_rejected_logps"):
+        assert cont.trainer.train_dataset[col] == pytest.approx(fresh.trainer.train_dataset[col], abs=1e-5)
+    # ... while the policy starts where the adapter left off (not at the reference).
+    batch = PreferenceCollator(StepEncoder(cont.processor, history="full"))(read_pairs(PAIRS)[:2])
+    policy = cont.trainer._sequence_logps(cont.trainer.model, batch)[0]
+    ref = torch.cat(cont.trainer.compute_ref_log_probs(cont.trainer.model, batch))
+    assert not torch.allclose(policy, ref, atol=1e-4)
+    with pytest.raises(SvllError, match="no LoRA adapter"):
+        build_stage3(_cfg(tiny_model_dir, tmp_path / "bad", f"lora.init_adapter={tmp_path}"), progress=False)

@@ -1,5 +1,5 @@
 """The pipeline's config (:class:`PipelineConfig`): data, base model, the three stages, the ablation,
-preferences (:class:`~svll.config.prefs.PrefsConfig`), evaluation (:class:`PipelineEval`, the shared
+preferences (:class:`PipelinePrefs`: :class:`~svll.config.prefs.PrefsConfig` plus the rounds), evaluation (:class:`PipelineEval`, the shared
 :class:`~svll.config.eval.EvalLoopConfig` plus the held-out set and the rows) and their loading."""
 
 from __future__ import annotations
@@ -26,10 +26,13 @@ __all__ = [
     "PipelineData",
     "PipelineEval",
     "PipelineModel",
+    "PipelinePrefs",
     "Row",
     "RowKey",
     "StageSpec",
     "read_pipeline_config",
+    "round_numbers",
+    "round_row",
 ]
 
 
@@ -149,6 +152,28 @@ class PipelineEval(EvalLoopConfig):
         return value
 
 
+class PipelinePrefs(PrefsConfig):
+    """The pipeline's ``prefs`` section: how the rollouts make Stage 3's pairs, and the preference rounds after."""
+
+    rounds: int = Field(
+        0, ge=0,
+        description="svll EXTENSION, not in the paper: preference rounds after Stage 3. Each rolls the latest Stage-3 "
+        "policy out on fresh tasks (the next `episodes` seeds), types its own violations and trains its adapter further "
+        "on the new pairs (same frozen Stage-2 reference); round k's pairs, adapter and evaluation go to "
+        "prefs_round<k>/, stage3_round<k>/, eval/stage3_round<k>.json. 0: the paper (pairs once, from Stage 2).",
+    )
+
+
+def round_numbers(rounds: int) -> list[int]:
+    """The round numbers of ``prefs.rounds`` extra rounds: Stage 3 itself is round 1, so ``2 .. rounds + 1``."""
+    return list(range(2, rounds + 2))
+
+
+def round_row(k: int) -> Row:
+    """The evaluation row of preference round ``k`` (its key is ``stage3_round<k>``)."""
+    return Row(f"SVLL-Stage 3, round {k}", model=f"stage3_round{k}")
+
+
 class PipelineConfig(Section):
     """The whole recipe: data, base model, the three stages, the ablation, preferences, evaluation, report."""
 
@@ -176,8 +201,9 @@ class PipelineConfig(Section):
     stage3: StageSpec = Field(
         default_factory=lambda: StageSpec(config="configs/tiny/stage3.yaml"), description="Stage 3: its YAML and overrides."
     )
-    prefs: PrefsConfig = Field(
-        default_factory=PrefsConfig, description="The Stage-2 rollouts that make Stage 3's preference pairs."
+    prefs: PipelinePrefs = Field(
+        default_factory=PipelinePrefs,
+        description="The Stage-2 rollouts that make Stage 3's preference pairs (and the rounds after).",
     )
     eval: PipelineEval = Field(
         default_factory=PipelineEval, description="The held-out tasks, the rows and how each is evaluated."

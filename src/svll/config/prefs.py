@@ -32,6 +32,13 @@ class PrefsConfig(Section):
         True, description="Fill the types the rollouts left short from expert states (marked counterfactual in the summary)."
     )
     include_invalid: bool = Field(False, description="Also keep parseable, non-executable sampled actions (invalid_action).")
+    premature_termination: bool = Field(
+        False,
+        description="svll EXTENSION, not in the paper: also type a TaskCompleted() before the goal holds as a "
+        "violation (premature_termination, the mirror image of failure to terminate) and pair it with the "
+        "expert's action, from rollouts and counterfactually; the per-type cap becomes target_pairs / 5. "
+        "false: the paper's four types.",
+    )
     batch_size: int = Field(16, ge=1, description="Episodes live at once.")
     chunk_episodes: int = Field(32, ge=1, description="Episodes rolled out between checks of the target.")
     history_actions: HistoryActions | None = Field(

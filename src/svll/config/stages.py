@@ -197,6 +197,12 @@ class LoraSection(Section):
         default_factory=lambda: ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"],
         description="Linear projections of the language model to adapt (never the vision blocks, never lm_head).",
     )
+    init_adapter: str | None = Field(
+        None,
+        description="A Stage-3 adapter directory to continue training (a preference round): its LoRA settings and "
+        "weights replace r, alpha, dropout and target_modules; the reference stays model.name_or_path with the "
+        "adapter off. null: a fresh adapter.",
+    )
 
 
 class BiasDPOSection(Section):

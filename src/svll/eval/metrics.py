@@ -25,6 +25,9 @@ correlated, so those intervals are narrower than an episode-level (cluster) inte
 a mean of values in ``[0, 1]`` with a spike at 0, so a t interval would be poor; the bootstrap is
 seeded, so the same episodes always give the same interval.
 
+**Premature termination** (``premature_termination``, svll's, not the paper's): the share of episodes whose
+last action is ``TaskCompleted()`` while the goal does not hold (Wilson interval).
+
 **Embodied-Reasoner's success** (``er_success``, for comparison with ER's "success"): ER's own
 ``metric()`` of the episode (:mod:`svll.eval.er_metric`) wherever the episode carries ``er_metrics``,
 which the runner records for every episode under both protocols. Only an episode without them (a
@@ -54,6 +57,7 @@ __all__ = [
     "DEFAULT_LOOP_K",
     "METRICS",
     "Estimate",
+    "PairedComparison",
     "bootstrap_mean_interval",
     "detect_loop",
     "er_key_action_success",
@@ -62,6 +66,9 @@ __all__ = [
     "key_actions_from_expert",
     "loop_rate",
     "ordered_categories",
+    "paired_success",
+    "premature_termination_rate",
+    "sign_test",
     "spl",
     "success_rate",
     "summarize",
@@ -253,6 +260,13 @@ def violation_rate(episodes: Sequence[EpisodeResult]) -> Estimate:
     return _proportion(k, sum(e.steps for e in episodes), "actions")
 
 
+def premature_termination_rate(episodes: Sequence[EpisodeResult]) -> Estimate:
+    """Episodes ended by ``TaskCompleted()`` while the goal did not hold (svll's extra episode metric, beside
+    the paper's five: a premature end is a failure LR, CVR and SR do not tell apart from running out of steps)."""
+    k = sum(bool(e.actions) and e.actions[-1] == _TERMINATE and not e.goal_satisfied for e in episodes)
+    return _proportion(k, len(episodes), "episodes")
+
+
 def er_success_rate(episodes: Sequence[EpisodeResult]) -> Estimate:
     """Embodied-Reasoner's success rate (reported beside SR, for comparison): ER's own ``metric()`` where an
     episode carries it (``er_metrics``), else the key-action approximation (``er_success``)."""
@@ -284,6 +298,50 @@ METRICS: dict[str, Callable[[Sequence[EpisodeResult]], Estimate]] = {
 """The five metrics by their table names, in the paper's column order."""
 
 
+@dataclass(frozen=True)
+class PairedComparison:
+    """Success of two policies on the same tasks, paired by ``task_id``.
+
+    Attributes:
+        n: tasks both ran.
+        wins: tasks ``a`` solved and ``b`` did not.
+        losses: tasks ``b`` solved and ``a`` did not.
+        p_value: exact two-sided sign test (binomial, 1/2) of wins against losses; 1.0 when both are 0.
+    """
+
+    n: int
+    wins: int
+    losses: int
+    p_value: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"n": self.n, "wins": self.wins, "losses": self.losses, "p_value": self.p_value}
+
+
+def sign_test(wins: int, losses: int) -> float:
+    """Exact two-sided sign test: ``P(X <= min(wins, losses)) * 2`` for ``X ~ Binomial(wins + losses, 1/2)``, capped at 1."""
+    n = wins + losses
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(min(wins, losses) + 1)) / 2**n
+    return min(1.0, 2 * tail)
+
+
+def paired_success(a: Sequence[EpisodeResult], b: Sequence[EpisodeResult]) -> PairedComparison:
+    """SR of ``a`` against ``b`` on the tasks both ran (matched by ``task_id``): wins, losses, sign-test p.
+
+    Raises:
+        ValueError: the two share no task.
+    """
+    b_by_task = {e.task_id: e.success for e in b}
+    both = [(e.success, b_by_task[e.task_id]) for e in a if e.task_id in b_by_task]
+    if not both:
+        raise ValueError("the two runs share no task")
+    wins = sum(x and not y for x, y in both)
+    losses = sum(y and not x for x, y in both)
+    return PairedComparison(len(both), wins, losses, sign_test(wins, losses))
+
+
 def violation_counts(episodes: Sequence[EpisodeResult]) -> dict[str, int]:
     """How many actions committed each violation type (every type present, zeros included)."""
     counts = Counter(v for e in episodes for v in e.violations if v is not None)
@@ -299,6 +357,7 @@ def _block(episodes: Sequence[EpisodeResult], paper_metrics: bool = True) -> dic
         "n_actions": sum(e.steps for e in episodes),
         "metrics": {name: fn(episodes).to_dict() for name, fn in METRICS.items()} if paper_metrics else {},
         "er_success": er_success_rate(episodes).to_dict(),
+        **({"premature_termination": premature_termination_rate(episodes).to_dict()} if paper_metrics else {}),
         "violations": violation_counts(episodes) if paper_metrics else {},
         **({"er_metrics": er} if (er := er_metrics_summary(episodes)) is not None else {}),
     }
@@ -319,7 +378,8 @@ def summarize(episodes: Sequence[EpisodeResult], *, paper_metrics: bool = True) 
             result files): ``metrics`` and ``violations`` are then empty, as those need the states.
 
     Returns:
-        ``{"n_episodes", "n_actions", "metrics": {SR, SPL, VAR, LR, CVR}, "er_success", "violations",
+        ``{"n_episodes", "n_actions", "metrics": {SR, SPL, VAR, LR, CVR}, "er_success", "premature_termination"
+        (with the paper metrics), "violations",
         "per_category": {category: the same block}}``; each metric is ``{"value", "ci95", "n", "unit",
         "interval"}``; ``"er_metrics"`` too where episodes carry them.
     """

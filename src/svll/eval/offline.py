@@ -1,4 +1,6 @@
-"""Offline evaluation: greedy next-action prediction on held-out steps (teacher-forced context).
+"""Offline evaluation: greedy next-action prediction on held-out steps (teacher-forced context), and the
+log-likelihood a model gives each step's action (:func:`action_logps`: the expert's, for likelihood
+displacement; a rejected one, for preference pairs).
 
 :func:`generate_responses` is the one place svll calls ``generate`` for next actions; the offline
 predictor here and the closed-loop ``hf`` policy (:mod:`svll.eval.policies.hf`) both use it.
@@ -138,3 +140,28 @@ def predict_actions(
             out.expected.append(step.action)
     model.train(was_training)
     return out
+
+
+@torch.no_grad()
+def action_logps(model: torch.nn.Module, encoder: StepEncoder, steps: list[Step], *, batch_size: int = 8) -> list[float]:
+    """``log pi(step.action | prompt)`` of each step, summed over the action's tokens (end-of-turn included).
+
+    Teacher-forced, one forward per batch through :class:`svll.modeling.collate.SFTCollator` (the exact
+    training encoding). Held-out expert steps before and after a stage measure likelihood displacement.
+    """
+    from svll.modeling.collate import SFTCollator
+    from svll.modeling.logprobs import token_logps
+
+    collate = SFTCollator(encoder)
+    device = next(model.parameters()).device
+    was_training = model.training
+    model.eval()
+    out: list[float] = []
+    for start in range(0, len(steps), batch_size):
+        batch = {k: v.to(device) for k, v in collate(steps[start : start + batch_size]).items()}
+        labels = batch.pop("labels")
+        logits = model(**batch, use_cache=False).logits[:, :-1]
+        targets = labels[:, 1:]
+        out.extend(token_logps(logits, targets.clamp(min=0), targets != -100).sum(dim=1).tolist())
+    model.train(was_training)
+    return [float(v) for v in out]

@@ -98,11 +98,15 @@ def render_markdown(runs: Sequence[dict[str, Any]], *, chart: str | None = None)
     if chart:
         out += ["", f"![metrics]({chart})"]
     out += ["", "## Success beside Embodied-Reasoner's success", ""]
-    out += ["| model | N | SR (%) | ER success (%) |", "|---|---:|---:|---:|"]
+    out.append("Premature end: episodes whose last action is TaskCompleted() while the goal does not hold "
+               "(svll's metric, not the paper's; Wilson interval).")
+    out += ["", "| model | N | SR (%) | ER success (%) | premature end (%) ↓ |", "|---|---:|---:|---:|---:|"]
     for label, run in zip(labels, runs):
         er = run.get("er_success")
+        early = run.get("premature_termination")
         sr = _cell(run["metrics"]["SR"]) if has_paper_metrics(run) else "–"
-        out.append(f"| {label} | {run['n_episodes']} | {sr} | {_cell(er) if er else '–'} |")
+        out.append(f"| {label} | {run['n_episodes']} | {sr} | {_cell(er) if er else '–'} | "
+                   f"{_cell(early) if early else '–'} |")
     if with_er:
         out += ["", "## Embodied-Reasoner's metrics", ""]
         out.append(

@@ -77,6 +77,7 @@ def build_results(
         "n_actions": summary["n_actions"],
         "metrics": summary["metrics"],
         "er_success": summary["er_success"],
+        **({"premature_termination": summary["premature_termination"]} if "premature_termination" in summary else {}),
         **({"er_metrics": summary["er_metrics"]} if "er_metrics" in summary else {}),
         "violations": summary["violations"],
         "per_category": summary["per_category"],

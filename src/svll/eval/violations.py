@@ -13,7 +13,11 @@ Each detector answers one question about the action taken from the state the ora
 An action carries at most one type: :func:`classify_violation` tries :data:`VIOLATIONS` in priority
 order (failure to terminate, erroneous navigation, invalid navigation, repetitive search) and returns
 the first that fits. An unparseable output (``action=None``) is no ``Navigate``; it can only be a
-failure to terminate. This module imports neither torch nor transformers, so the simulator's tests
+failure to terminate.
+
+:func:`premature_termination` (``TaskCompleted()`` before the goal holds) is an svll extension, kept out
+of :data:`VIOLATIONS`: preference building can add it (``prefs.premature_termination``) and the
+evaluation reports it as its own episode rate, never inside CVR. This module imports neither torch nor transformers, so the simulator's tests
 and any environment adapter can use it.
 """
 
@@ -25,6 +29,7 @@ from collections.abc import Callable
 from svll.envs.base import Oracle
 
 __all__ = [
+    "PREMATURE_TERMINATION",
     "VIOLATIONS",
     "VIOLATION_PRIORITY",
     "VIOLATION_TYPES",
@@ -32,6 +37,7 @@ __all__ = [
     "erroneous_navigation",
     "failure_to_terminate",
     "invalid_navigation",
+    "premature_termination",
     "repetitive_search",
 ]
 
@@ -85,6 +91,16 @@ VIOLATION_PRIORITY: tuple[str, ...] = tuple(VIOLATIONS)
 
 VIOLATION_TYPES: tuple[str, ...] = ("invalid_navigation", "repetitive_search", "erroneous_navigation", "failure_to_terminate")
 """The four types in DESIGN §7's numbering (the order reports list them in)."""
+
+
+PREMATURE_TERMINATION = "premature_termination"
+"""An svll EXTENSION, not one of the paper's four types: ``TaskCompleted()`` before the goal holds."""
+
+
+def premature_termination(oracle: Oracle, action: str | None) -> bool:
+    """The goal is not satisfied and the action is ``TaskCompleted()`` (svll extension: the mirror image of
+    :func:`failure_to_terminate`; never part of :data:`VIOLATIONS`, so CVR stays the paper's)."""
+    return not oracle.goal_satisfied and _verb_arg(action)[0] == _TERMINATE
 
 
 def classify_violation(oracle: Oracle, action: str | None) -> str | None:

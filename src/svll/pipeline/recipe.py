@@ -10,6 +10,9 @@ Steps, in order, all writing into one run directory (``output_dir``)::
     direct_stage2  Stage 2 from the base: the paper's ablation      -> direct_stage2/
     prefs        Stage-2 rollouts (temperature sampling, train split) -> prefs/ (pairs.jsonl, summary.json)
     stage3       LoRA + Bias-DPO on those pairs (from stage2)      -> stage3/
+    prefs_round<k>, stage3_round<k>, eval_stage3_round<k>  (k = 2 .. prefs.rounds + 1, svll extension)
+                 the previous Stage-3 policy's rollouts, its adapter trained further on them
+                 (reference: stage2, adapter off), evaluated  -> prefs_round<k>/, stage3_round<k>/
     eval_<row>   closed-loop evaluation on data/test/tasks.jsonl   -> eval/<row>.json
     report       Table 1, chart, categories, violations, loss curves, preference summary -> report.md
 
@@ -44,7 +47,16 @@ import yaml
 from svll.atomic import atomic_write_text
 from svll.config.eval import EvalConfig, EvalLoopConfig
 from svll.config.overrides import expand_dotted, has_dotted, merge, read_yaml, set_dotted, validate
-from svll.config.pipeline import ROWS, STEPS, PipelineConfig, Row, read_pipeline_config
+from svll.config.pipeline import (
+    ROWS,
+    STEPS,
+    PipelineConfig,
+    Row,
+    read_pipeline_config,
+    round_numbers,
+    round_row,
+)
+from svll.config.prefs import PrefsConfig
 from svll.config.stages import STAGE_CONFIGS, StageConfig
 from svll.errors import ConfigError, SvllError
 from svll.pipeline.steps import PipelineResult, PipelineStep, RunLayout, StepRunner
@@ -61,6 +73,7 @@ __all__ = [
 ]
 
 CONFIG_FILENAME = "pipeline_config.yaml"
+_STEP_LABELS = {"stage2": "Stage-2", "stage3": "Stage-3"}
 
 
 # Keys of a stage config the pipeline sets itself: overriding them would break the chain.
@@ -128,7 +141,31 @@ def resolve_stage_configs(cfg: PipelineConfig, *, source: str = "pipeline") -> d
             "output_dir": str(layout.stage("stage3")), "model.name_or_path": str(layout.stage("stage2")),
             "data.train_file": str(layout.prefs / "pairs.jsonl"),
         }, source),
+        **{f"stage3_round{k}": _stage_config("stage3", cfg.stage3.config, [("stage3.overrides", cfg.stage3.overrides)], {
+            "output_dir": str(layout.stage(f"stage3_round{k}")), "model.name_or_path": str(layout.stage("stage2")),
+            "data.train_file": str(round_prefs_dir(layout, k) / "pairs.jsonl"),
+            "lora.init_adapter": str(layout.stage(previous_stage3(k))),
+        }, source) for k in round_numbers(cfg.prefs.rounds)},
     }
+
+
+def previous_stage3(k: int) -> str:
+    """The step whose adapter preference round ``k`` starts from (and rolls out): ``stage3`` for round 2."""
+    return "stage3" if k == 2 else f"stage3_round{k - 1}"
+
+
+def round_prefs_dir(layout: RunLayout, k: int) -> Path:
+    """Where preference round ``k``'s pairs go."""
+    return layout.root / f"prefs_round{k}"
+
+
+def row_spec(key: str) -> Row:
+    """The row ``key``: one of :data:`ROWS`, or ``stage3_round<k>`` (a preference round's)."""
+    if key in ROWS:
+        return ROWS[key]
+    if key.startswith("stage3_round") and key[len("stage3_round"):].isdigit():
+        return round_row(int(key[len("stage3_round"):]))
+    raise SvllError(f"unknown evaluation row {key!r}")
 
 
 class Pipeline(StepRunner):
@@ -141,7 +178,11 @@ class Pipeline(StepRunner):
         self.progress = progress
         self.command = command
         self.stages = resolve_stage_configs(cfg)
+        self.rounds = round_numbers(cfg.prefs.rounds) if "stage3" in cfg.eval.rows else []
         self.rows = [k for k in ROWS if k in cfg.eval.rows]
+        if self.rounds:
+            at = self.rows.index("stage3") + 1
+            self.rows[at:at] = [f"stage3_round{k}" for k in self.rounds]
         self.steps = self._build_steps()
 
     # -- step list ------------------------------------------------------------------------------
@@ -153,6 +194,7 @@ class Pipeline(StepRunner):
             need.add("direct_stage2")
         if "stage3" in rows:
             need |= {"prefs", "stage3"}
+            need |= {f"{step}_round{k}" for k in self.rounds for step in ("prefs", "stage3")}
         return need
 
     def _build_steps(self) -> list[PipelineStep]:
@@ -164,6 +206,7 @@ class Pipeline(StepRunner):
         gen = {"image_size": size, "perturb_rate": d.perturb_rate, "categories": list(d.categories), "labels": d.labels,
                "observe_order": OBSERVE_ORDER}
         stage_cfg = {name: _stage_fingerprint_config(c) for name, c in self.stages.items()}
+        prefs_cfg = cfg.prefs.model_dump(mode="json", exclude={"rounds"})  # rounds add steps; they change no pair
         prefs_seed = cfg.prefs.seed if cfg.prefs.seed is not None else (
             d.train_seed + d.train_episodes if cfg.prefs.split == "train" else 0)
         all_steps = [
@@ -181,17 +224,28 @@ class Pipeline(StepRunner):
                    (lay.stage(name) / "train_report.json",), resumable=True)
               for name, deps in (("stage1", ("data", "base")), ("stage2", ("data", "stage1")),
                                  ("direct_stage2", ("data", "base")))),
-            PipelineStep("prefs", ("stage2",), {**cfg.prefs.model_dump(mode="json"), "seed": prefs_seed, **gen,
+            PipelineStep("prefs", ("stage2",), {**prefs_cfg, "seed": prefs_seed, **gen,
                                         "device": cfg.eval.device, "history_actions": prefs_history(cfg)},
                  lambda resume: self._run_prefs(prefs_seed), (lay.prefs,), (lay.prefs / "pairs.jsonl",)),
             PipelineStep("stage3", ("stage2", "prefs"), stage_cfg["stage3"], self._stage_runner("stage3"), (lay.stage("stage3"),),
                  (lay.stage("stage3") / "train_report.json",), resumable=True),
         ]
+        for k in round_numbers(cfg.prefs.rounds):
+            # Round k: the previous adapter's rollouts on the next `episodes` fresh seeds, then that adapter trained on.
+            seed_k, prev, out_k = prefs_seed + (k - 1) * cfg.prefs.episodes, previous_stage3(k), round_prefs_dir(lay, k)
+            name = f"stage3_round{k}"
+            all_steps += [
+                PipelineStep(f"prefs_round{k}", (prev,), {**prefs_cfg, "seed": seed_k, **gen, "device": cfg.eval.device,
+                                                          "history_actions": prefs_history(cfg), "policy": prev},
+                             self._prefs_runner(seed_k, prev, out_k), (out_k,), (out_k / "pairs.jsonl",)),
+                PipelineStep(name, ("stage2", f"prefs_round{k}", prev), stage_cfg[name], self._stage_runner(name),
+                             (lay.stage(name),), (lay.stage(name) / "train_report.json",), resumable=True),
+            ]
         # Every row runs under the eval section's loop settings (a key added to EvalLoopConfig later needs
         # its old behaviour in LATER_DEFAULTS, or every finished row is redone).
         eval_common = cfg.eval.model_dump(mode="json", include=set(EvalLoopConfig.model_fields))
         for key in self.rows:
-            row = ROWS[key]
+            row = row_spec(key)
             deps = ("eval_tasks",) + ((row.model,) if row.model else ())
             all_steps.append(PipelineStep(f"eval_{key}", deps, {"row": key, "label": row.label, "spec": self._spec(row),
                                                         "blank_images": row.blank_images, **eval_common},
@@ -218,7 +272,7 @@ class Pipeline(StepRunner):
         if from_step is not None:
             if from_step == "eval":
                 from_step = next((n for n in names if n in {f"eval_{k}" for k in ROWS}), "report")
-            if from_step not in STEPS:
+            if from_step not in STEPS and from_step not in names:
                 raise SvllError(f"--from: unknown step {from_step!r}; steps: {', '.join(STEPS)} (or eval)")
             if from_step not in names:
                 raise SvllError(f"--from: step {from_step!r} is not part of this pipeline (eval.rows leaves it out)")
@@ -278,7 +332,13 @@ class Pipeline(StepRunner):
 
         return run
 
-    def _run_prefs(self, seed: int) -> dict[str, Any]:
+    def _prefs_runner(self, seed: int, policy_step: str, out: Path) -> Callable[[bool], dict[str, Any]]:
+        def run(resume: bool) -> dict[str, Any]:
+            return self._run_prefs(seed, policy_step, out)
+
+        return run
+
+    def _run_prefs(self, seed: int, policy_step: str = "stage2", out: Path | None = None) -> dict[str, Any]:
         from svll.eval.environments import EnvOptions, build_env
         from svll.eval.policies import PolicyOptions, build_policy
         from svll.preferences import build_preferences
@@ -287,15 +347,19 @@ class Pipeline(StepRunner):
         setup = build_env("sim", EnvOptions(episodes=p.episodes, seed=seed, categories=list(d.categories),
                                             image_size=d.image_size,
                                             extra={"split": p.split, "perturb_rate": d.perturb_rate, "labels": d.labels}))
-        policy = build_policy(f"hf:{self.layout.stage('stage2')}",
+        policy = build_policy(f"hf:{self.layout.stage(policy_step)}",
                               PolicyOptions(seed=seed, temperature=p.temperature, device=self.cfg.eval.device))
-        config = p.model_copy(update={"seed": seed, "history_actions": prefs_history(self.cfg)})
-        result = build_preferences(policy, setup.factory, setup.tasks, self.layout.prefs, config, progress=self.progress)
+        config = PrefsConfig(**p.model_dump(exclude={"rounds"})).model_copy(
+            update={"seed": seed, "history_actions": prefs_history(self.cfg)})
+        result = build_preferences(policy, setup.factory, setup.tasks, out or self.layout.prefs, config,
+                                   progress=self.progress)
         s = result.summary
         rollout = sum(v["rollout"] for v in s["by_type"].values())
+        who = _STEP_LABELS.get(policy_step, policy_step)
         return {"pairs": s["pairs"], "rollout": rollout, "counterfactual": s["pairs"] - rollout,
+                "policy": policy_step, "policy_violation_rate": s["policy_violation_rate"],
                 "line": f"{s['pairs']} pairs ({rollout} from {s['episodes']} rollouts, {s['pairs'] - rollout} "
-                        f"counterfactual); Stage-2 violation rate {100 * s['policy_violation_rate']:.1f}% "
+                        f"counterfactual); {who} violation rate {100 * s['policy_violation_rate']:.1f}% "
                         f"of {s['policy_actions']} sampled actions"}
 
     def _eval_runner(self, key: str) -> Callable[[bool], dict[str, Any]]:
@@ -306,7 +370,7 @@ class Pipeline(StepRunner):
 
     def eval_config(self, key: str) -> EvalConfig:
         """The evaluation of row ``key``: the ``eval`` section's loop settings on the held-out tasks."""
-        row, e = ROWS[key], self.cfg.eval
+        row, e = row_spec(key), self.cfg.eval
         loop = e.model_dump(include=set(EvalLoopConfig.model_fields))
         return EvalConfig(**loop, policy=self._spec(row), env="sim", label=row.label,
                           tasks=str(self.layout.test_tasks), blank_images=row.blank_images)

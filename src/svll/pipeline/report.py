@@ -21,12 +21,47 @@ class PipelineView(Protocol):
     stages: Mapping[str, Any]
     rows: Sequence[str]
     steps: Sequence[PipelineStep]
+    rounds: Sequence[int]
 
-__all__ = ["findings", "write_pipeline_report"]
+__all__ = ["findings", "round_table", "write_pipeline_report"]
 
 
 _STAGE_LABELS = {"stage1": "SVLL-Stage 1", "stage2": "SVLL-Stage 2", "direct_stage2": "Direct Stage 2",
                  "stage3": "SVLL-Stage 3"}
+
+
+def _stage_label(name: str) -> str:
+    if name.startswith("stage3_round"):
+        return f"SVLL-Stage 3, round {name[len('stage3_round'):]}"
+    return _STAGE_LABELS.get(name, name)
+
+
+def round_table(runs: dict[str, dict[str, Any]], markers: dict[str, dict[str, Any]], rounds: Sequence[int]) -> list[str]:
+    """The preference rounds (svll extension), a row per round: Stage 3 itself is round 1 (pairs from Stage 2),
+    round k's pairs come from round k-1's policy. SR, CVR and premature ends on the held-out tasks."""
+    out = ["## Preference rounds (svll extension)", "",
+           "Round 1 is Stage 3 (pairs from the Stage-2 policy); round k rolls out round k-1's policy on fresh "
+           "tasks, keeps its own violations as pairs and trains the same adapter further (reference: Stage 2, "
+           "adapter off). Held-out test tasks, as in Table 1.", "",
+           "| round | rolled out | pairs (rollout + counterfactual) | its violation rate while sampling | "
+           "B-DPO steps, loss first → last | SR (%) | CVR (%) | premature end (%) |",
+           "|---|---|---:|---:|---:|---:|---:|---:|"]
+    steps = [("prefs", "stage3"), *((f"prefs_round{r}", f"stage3_round{r}") for r in rounds)]
+    for k, (prefs, stage) in enumerate(steps, 1):
+        p = markers.get(prefs, {}).get("summary", {})
+        t = markers.get(stage, {}).get("summary", {})
+        run = runs.get(stage)
+        pairs = f"{p.get('pairs', '–')} ({p.get('rollout', '–')} + {p.get('counterfactual', '–')})"
+        rate = f"{100 * p['policy_violation_rate']:.1f}%" if "policy_violation_rate" in p else "–"
+        loss = (f"{t.get('global_step', '–')}, {t['loss_first']:.3f} → {t['loss_last']:.3f}" if "loss_first" in t
+                else str(t.get("global_step", "–")))
+        cells = ["–", "–", "–"]
+        if run:
+            early = run.get("premature_termination")
+            cells = [_pct(run["metrics"]["SR"]), _pct(run["metrics"]["CVR"]), _pct(early) if early else "–"]
+        who = _stage_label(p.get("policy", "stage2" if k == 1 else f"stage3_round{k - 1}"))
+        out.append(f"| {k} | {who} | {pairs} | {rate} | {loss} | {' | '.join(cells)} |")
+    return out
 
 
 def _pct(m: dict[str, Any]) -> str:
@@ -81,6 +116,15 @@ def findings(runs: dict[str, dict[str, Any]]) -> list[str]:
                 cvr = runs["stage3"]["metrics"]["CVR"], runs["stage2"]["metrics"]["CVR"]
                 text += f" CVR {_pct(cvr[0])} vs {_pct(cvr[1])}."
             out.append(text)
+    round_keys = sorted((k for k in sr if k.startswith("stage3_round")), key=lambda k: int(k[len("stage3_round"):]))
+    for key in round_keys:
+        k = int(key[len("stage3_round"):])
+        prev = "stage3" if k == 2 else f"stage3_round{k - 1}"
+        if prev in sr:
+            verdict = {"higher": "higher", "lower": "lower", "overlap": "not clearly different (intervals overlap)"}
+            out.append(f"Preference round {k} vs round {k - 1}: SR {_pct(sr[key])} vs {_pct(sr[prev])}, "
+                       f"{verdict[_compare(sr[key], sr[prev])]}; CVR {_pct(runs[key]['metrics']['CVR'])} vs "
+                       f"{_pct(runs[prev]['metrics']['CVR'])}.")
     if "stage2" in sr and "stage2_blank" in sr:
         verdict = _compare(sr["stage2"], sr["stage2_blank"])
         out.append(f"Fed a blank frame, the Stage-2 policy's SR goes from {_pct(sr['stage2'])} to "
@@ -106,7 +150,7 @@ def _loss_curves(stage_reports: dict[str, dict[str, Any]], path: Path) -> Path |
         if any("loss/dpo" in e for e in losses):
             ax.plot(steps, [e.get("loss/dpo", float("nan")) for e in losses], label="loss/dpo")
             ax.legend(fontsize=8)
-        ax.set_title(_STAGE_LABELS.get(name, name))
+        ax.set_title(_stage_label(name))
         ax.set_xlabel("optimizer step")
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("training loss")
@@ -132,8 +176,10 @@ def write_pipeline_report(pipeline: PipelineView) -> Path:
     write_report(list(runs.values()), md_path)  # Table 1, chart, categories, violations
     evaluation = md_path.read_text(encoding="utf-8")
     markers = {s.name: read_json(lay.marker(s.name)) or {} for s in pipeline.steps if s.name != "report"}
+    rounds = list(pipeline.rounds)
     stage_reports = {n: read_json(lay.stage(n) / "train_report.json") or {}
-                     for n in ("stage1", "stage2", "direct_stage2", "stage3") if n in markers}
+                     for n in ("stage1", "stage2", "direct_stage2", "stage3", *(f"stage3_round{k}" for k in rounds))
+                     if n in markers}
 
     out = [f"# svll pipeline report: {root}", ""]
     if pipeline.command:
@@ -166,7 +212,9 @@ def write_pipeline_report(pipeline: PipelineView) -> Path:
         data = report.get("data", {})
         n_train = data.get("train_steps", data.get("pairs", "–"))
         start = Path(c.model.name_or_path).name
-        out.append(f"| {_STAGE_LABELS[name]} | {start} | {n_train} | {report.get('train', {}).get('global_step', '–')} | "
+        if getattr(getattr(c, "lora", None), "init_adapter", None):
+            start = f"{start} + adapter {Path(c.lora.init_adapter).name}"
+        out.append(f"| {_stage_label(name)} | {start} | {n_train} | {report.get('train', {}).get('global_step', '–')} | "
                    f"{loss} | {acc} | {duration(float(markers[name].get('seconds', 0)))} |")
     _loss_curves(stage_reports, root / "loss_curves.png")
 
@@ -178,6 +226,9 @@ def write_pipeline_report(pipeline: PipelineView) -> Path:
                 f"{summary.get('history_actions', 'attempted')} actions in the history); counterfactual fill "
                 f"{'on' if cfg.prefs.counterfactual else 'off'} — pairs synthesised from expert states are counted "
                 "apart from the policy's own violations.", "", "```", format_summary(summary), "```"]
+
+    if rounds:
+        out += ["", *round_table(runs, markers, rounds)]
 
     out += ["", "## Steps", "", "| step | time | finished (UTC) |", "|---|---:|---|"]
     for name, marker in markers.items():

@@ -100,6 +100,8 @@ LATER_DEFAULTS: dict[str, Any] = {
     "history_actions": "attempted",  # eval.*; the prefs step's (resolved)
     "mistake_history": "attempted",  # the data step's (resolved)
     "protocol": "paper",  # eval.*
+    "init_adapter": None,  # stage3.lora.*
+    "premature_termination": False,  # prefs.*
 }
 """Config keys added after run directories existed, with the value that does what every run did before
 them. A key holding that value is left out of a fingerprint (at any depth), so an upgrade retrains or

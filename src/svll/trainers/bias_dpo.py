@@ -348,9 +348,12 @@ def build_stage3(cfg: Stage3Config, *, progress: bool = True) -> Stage3Setup:
         attn_implementation=cfg.model.attn_implementation,
     )
     freeze_vision_encoder(model, train_merger=False)
-    lora = build_lora_config(
-        model, r=cfg.lora.r, alpha=cfg.lora.alpha, dropout=cfg.lora.dropout, target_modules=cfg.lora.target_modules
-    )
+    if cfg.lora.init_adapter:
+        lora = adapter_lora_config(cfg.lora.init_adapter)
+    else:
+        lora = build_lora_config(
+            model, r=cfg.lora.r, alpha=cfg.lora.alpha, dropout=cfg.lora.dropout, target_modules=cfg.lora.target_modules
+        )
     encoder = StepEncoder(
         processor, history=history, max_history=max_history, max_length=cfg.train.max_length,
         images_kwargs=images_kwargs(cfg.model), system=system,
@@ -385,7 +388,35 @@ def build_stage3(cfg: Stage3Config, *, progress: bool = True) -> Stage3Setup:
         image_cache=image_cache,
         cache_ref_logps=t.cache_ref_logps,
     )
+    if cfg.lora.init_adapter:
+        # After the trainer built the reference table (adapter off: the Stage-2 model), so a preference round
+        # trains the previous round's adapter against the same frozen reference.
+        load_adapter_weights(trainer.model, cfg.lora.init_adapter)
     return Stage3Setup(trainer, processor, cfg, pairs)
+
+
+def adapter_lora_config(adapter_dir: str) -> Any:
+    """The ``LoraConfig`` a saved Stage-3 adapter was trained with (inference mode off), for continuing it."""
+    from peft import LoraConfig
+
+    if not (Path(adapter_dir) / "adapter_config.json").is_file():
+        raise SvllError(f"lora.init_adapter: {adapter_dir!r} holds no LoRA adapter (no adapter_config.json)")
+    config = LoraConfig.from_pretrained(adapter_dir)
+    config.inference_mode = False
+    return config
+
+
+def load_adapter_weights(model: torch.nn.Module, adapter_dir: str) -> None:
+    """Copy a saved adapter's weights into ``model``'s ``default`` adapter (every LoRA weight must match)."""
+    from peft.utils import load_peft_weights, set_peft_model_state_dict
+
+    weights = load_peft_weights(adapter_dir, device=str(next(model.parameters()).device))
+    result = set_peft_model_state_dict(model, weights, adapter_name="default")
+    missing = [k for k in result.missing_keys if "lora_" in k]
+    unexpected = list(getattr(result, "unexpected_keys", []))
+    if missing or unexpected or not weights:
+        raise SvllError(f"lora.init_adapter: {adapter_dir!r} does not fit this model "
+                        f"({len(missing)} LoRA weights missing, {len(unexpected)} unexpected)")
 
 
 def run_stage3(cfg: Stage3Config, *, progress: bool = True) -> Stage3Result:
@@ -433,4 +464,13 @@ def performance_report(trainer: BiasDPOTrainer) -> dict[str, Any]:
     }
 
 
-__all__ = ["BiasDPOTrainer", "Stage3Result", "Stage3Setup", "build_stage3", "performance_report", "run_stage3"]
+__all__ = [
+    "BiasDPOTrainer",
+    "Stage3Result",
+    "Stage3Setup",
+    "adapter_lora_config",
+    "build_stage3",
+    "load_adapter_weights",
+    "performance_report",
+    "run_stage3",
+]
