@@ -253,6 +253,9 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     import torch
 
+    from svll.progress import quiet_library_bars
+
+    quiet_library_bars()
     torch.set_num_threads(args.threads)
     sweep = Sweep(args)
     rows = []

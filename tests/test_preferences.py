@@ -209,6 +209,17 @@ def test_prefs_build_on_a_tiny_stage2_checkpoint_then_stage3_trains(tmp_path: Pa
                "train.batch_size=2", "--no-progress")
     assert out.returncode == 0, out.stderr
     assert (tmp_path / "s3" / "adapter_model.safetensors").is_file()
+    # A preference round by hand: the Stage-3 adapter's own rollouts, then that adapter trained on them.
+    round2 = tmp_path / "prefs2"
+    out = _run("-m", "svll.cli", "prefs", "build", "--policy", f"hf:{tmp_path / 's3'}", "--episodes", "4", "--seed", "6",
+               "--target-pairs", "10", "--premature-termination", "--out", str(round2), "--no-progress")
+    assert out.returncode == 0, out.stderr
+    assert json.loads((round2 / "summary.json").read_text())["policy"] == f"hf:{tmp_path / 's3'}"
+    out = _run("-m", "svll.train", "stage3", "--config", "configs/tiny/stage3.yaml", f"model.name_or_path={s2}",
+               f"output_dir={tmp_path / 's3r2'}", f"data.train_file={round2 / 'pairs.jsonl'}", "train.max_steps=1",
+               "train.batch_size=2", f"lora.init_adapter={tmp_path / 's3'}", "--no-progress")
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "s3r2" / "adapter_model.safetensors").is_file()
 
 
 class RejectedFirst(Scripted):

@@ -34,7 +34,8 @@ def test_every_schema_flag_has_the_schema_default(path: tuple[str, ...], schema:
 def test_prefs_defaults_are_the_pipelines() -> None:
     from svll.config.pipeline import PipelineConfig
 
-    assert PipelineConfig(output_dir="x").prefs == PrefsConfig()
+    prefs = PipelineConfig(output_dir="x").prefs
+    assert PrefsConfig(**prefs.model_dump(exclude={"rounds"})) == PrefsConfig() and prefs.rounds == 0
     assert (PrefsConfig().target_pairs, PrefsConfig().counterfactual) == (400, True)
 
 

@@ -22,12 +22,14 @@ def _split(text: str) -> str:
 
 
 def add_prefs_parser(sub: argparse._SubParsersAction) -> None:
-    """``svll prefs build --policy hf:STAGE2_DIR --env sim --episodes N --seed S --temperature T ...``."""
+    """``svll prefs build --policy hf:STAGE2_DIR|hf:STAGE3_DIR --env sim --episodes N --seed S --temperature T ...``."""
     prefs = sub.add_parser("prefs", help="preference pairs for Stage 3").add_subparsers(dest="prefs_command",
                                                                                        required=True)
     p = leaf(prefs, "build", help="roll a policy out and keep its typed violations as preference pairs")
     f = PrefsConfig
-    p.add_argument("--policy", required=True, help="hf:STAGE2_DIR (or any svll eval policy spec)")
+    p.add_argument("--policy", required=True,
+                   help="hf:STAGE2_DIR, or hf:STAGE3_DIR (a Stage-3 adapter: the pairs of a preference round; train "
+                        "on with stage3 lora.init_adapter=STAGE3_DIR), or any svll eval policy spec")
     p.add_argument("--env", default="sim", help="sim (the built-in simulator) or file.py:factory (needs --tasks)")
     add_field(p, "--episodes", f, type=int)
     add_field(p, "--seed", f, type=int)
@@ -40,6 +42,7 @@ def add_prefs_parser(sub: argparse._SubParsersAction) -> None:
     add_field(p, "--max-per-type", f, type=int)
     add_field(p, "--continue", f, "continue_with", choices=["policy", "expert"])
     add_field(p, "--include-invalid", f, action="store_true")
+    add_field(p, "--premature-termination", f, action="store_true")
     add_field(p, "--counterfactual", f, action=argparse.BooleanOptionalAction)
     add_field(p, "--batch-size", f, type=int)
     add_field(p, "--chunk-episodes", f, type=int)
