@@ -225,7 +225,11 @@ def write_pipeline_report(pipeline: PipelineView) -> Path:
                 f"(continuing with the {cfg.prefs.continue_with}'s action; "
                 f"{summary.get('history_actions', 'attempted')} actions in the history); counterfactual fill "
                 f"{'on' if cfg.prefs.counterfactual else 'off'} — pairs synthesised from expert states are counted "
-                "apart from the policy's own violations.", "", "```", format_summary(summary), "```"]
+                "apart from the policy's own violations."
+                + (" Pair types: the paper's four plus premature_termination (TaskCompleted() before the goal "
+                   "holds), an svll extension (prefs.premature_termination: true; false gives the paper's four)."
+                   if cfg.prefs.premature_termination else " Pair types: the paper's four."),
+                "", "```", format_summary(summary), "```"]
 
     if rounds:
         out += ["", *round_table(runs, markers, rounds)]
