@@ -250,7 +250,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variants", nargs="*", default=[], help=f"built-in variants: {', '.join(BUILTIN)}")
     p.add_argument("--variant", action="append", default=[], help="NAME=SETTING,SETTING,... (repeatable)")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--table", action="store_true",
+                   help="print the table of every variant in OUT/results.jsonl (the latest row of each) and exit")
     args = p.parse_args(argv)
+    if args.table:
+        out = Path(args.out)
+        latest: dict[str, dict[str, Any]] = {}
+        for line in (out / "results.jsonl").read_text(encoding="utf-8").splitlines():
+            row = json.loads(line)
+            latest[row["variant"]] = row
+        stage2 = json.loads((out / "stage2" / f"val_eval_{args.episodes}_{args.seed}.json").read_text())
+        print(table(stage2, list(latest.values())))
+        return 0
     import torch
 
     from svll.progress import quiet_library_bars
