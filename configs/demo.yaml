@@ -44,10 +44,15 @@ prefs:
   target_pairs: 400
   counterfactual: true     # types the policy left short are filled from expert states (reported apart)
   batch_size: 16
+  premature_termination: false  # svll extension (TaskCompleted() before the goal as a 5th pair type): measured, did not pay
+  rounds: 0                # svll extension (preference rounds after Stage 3): 0 = the paper's pairs once
 stage3:
   config: configs/tiny/stage3.yaml
   overrides:
-    train: {max_steps: 100, batch_size: 8, learning_rate: 1.0e-3, logging_steps: 5, save_steps: 50, save_total_limit: 1}
+    # learning rate 3e-4, not 1e-3: on val tasks (docs/results.md, 2026-12-18) 1e-3 displaced the expert's
+    # Navigate by 3.8 nats a step (the rejected side is 92% Navigate) and ended more episodes prematurely;
+    # 3e-4 kept SR (14% vs Stage 2's 13%) and cut CVR with intervals apart
+    train: {max_steps: 100, batch_size: 8, learning_rate: 3.0e-4, logging_steps: 5, save_steps: 50, save_total_limit: 1}
 eval:
   episodes: 80             # test-split seeds 2,000,000..2,000,079, never trained on
   seed: 0
