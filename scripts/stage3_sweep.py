@@ -204,7 +204,7 @@ class Sweep:
         ll, ll0 = ev["expert_logps"], self.stage2["expert_logps"]
         losses = [e for e in report.get("losses", []) if "loss/dpo" in e]
         row = {
-            "variant": name, "settings": settings, **mix,
+            "variant": name, "settings": settings, "val_episodes": self.args.episodes, "val_seed": self.args.seed, **mix,
             "SR": r["metrics"]["SR"], "CVR": r["metrics"]["CVR"], "LR": r["metrics"]["LR"],
             "premature": r.get("premature_termination"),
             "paired_vs_stage2": paired.to_dict(),
@@ -251,14 +251,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variant", action="append", default=[], help="NAME=SETTING,SETTING,... (repeatable)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--table", action="store_true",
-                   help="print the table of every variant in OUT/results.jsonl (the latest row of each) and exit")
+                   help="print the table of every variant in OUT/results.jsonl evaluated on --episodes/--seed (the latest "
+                        "row of each) and exit")
     args = p.parse_args(argv)
     if args.table:
         out = Path(args.out)
         latest: dict[str, dict[str, Any]] = {}
         for line in (out / "results.jsonl").read_text(encoding="utf-8").splitlines():
             row = json.loads(line)
-            latest[row["variant"]] = row
+            if (row.get("val_episodes"), row.get("val_seed")) == (args.episodes, args.seed):
+                latest[row["variant"]] = row
         stage2 = json.loads((out / "stage2" / f"val_eval_{args.episodes}_{args.seed}.json").read_text())
         print(table(stage2, list(latest.values())))
         return 0
