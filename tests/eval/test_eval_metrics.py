@@ -249,3 +249,14 @@ def test_paired_comparison_matches_tasks_not_positions():
     assert paired_comparison(a, [_task("x", True)]) is None
     # The same task id under another seed is another task.
     assert paired_comparison([_task("t1", True, seed=1)], [_task("t1", True, seed=2)]) is None
+
+
+def test_premature_termination_rate():
+    from svll.eval.metrics import premature_termination_rate
+
+    early = _ep("search", ["Navigate(A)", "TaskCompleted()"], [True, True], [None, None], success=False, expert=2)
+    late = _ep("search", ["Navigate(A)"] * 3, [True] * 3, [None] * 3, success=False, expert=2)
+    won = _ep("manipulation", ["Pick(X)", "TaskCompleted()"], [True, True], [None, None], success=True, expert=2)
+    rate = premature_termination_rate([early, late, won])
+    assert (rate.value, rate.n, rate.unit) == (pytest.approx(1 / 3), 3, "episodes")
+    assert summarize([early, late, won])["premature_termination"]["value"] == pytest.approx(1 / 3)

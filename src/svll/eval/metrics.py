@@ -31,6 +31,9 @@ task id and seed) are compared on the pairs, not by overlapping intervals. SR: M
 other did not). SPL: a seeded paired bootstrap of the mean per-task difference (:func:`paired_bootstrap`),
 with its 95% percentile interval and a two-sided p-value.
 
+**Premature termination** (``premature_termination``, svll's, not the paper's): the share of episodes whose
+last action is ``TaskCompleted()`` while the goal does not hold (Wilson interval).
+
 **Embodied-Reasoner's success** (``er_success``, for comparison with ER's "success"): ER's own
 ``metric()`` of the episode (:mod:`svll.eval.er_metric`) wherever the episode carries ``er_metrics``,
 which the runner records for every episode under both protocols. Only an episode without them (a
@@ -71,6 +74,7 @@ __all__ = [
     "loop_rate",
     "ordered_categories",
     "paired_comparison",
+    "premature_termination_rate",
     "spl",
     "spl_value",
     "success_rate",
@@ -312,6 +316,13 @@ def violation_rate(episodes: Sequence[EpisodeResult]) -> Estimate:
     return _proportion(k, sum(e.steps for e in episodes), "actions")
 
 
+def premature_termination_rate(episodes: Sequence[EpisodeResult]) -> Estimate:
+    """Episodes ended by ``TaskCompleted()`` while the goal did not hold (svll's extra episode metric, beside
+    the paper's five: a premature end is a failure LR, CVR and SR do not tell apart from running out of steps)."""
+    k = sum(bool(e.actions) and e.actions[-1] == _TERMINATE and not e.goal_satisfied for e in episodes)
+    return _proportion(k, len(episodes), "episodes")
+
+
 def er_success_rate(episodes: Sequence[EpisodeResult]) -> Estimate:
     """Embodied-Reasoner's success rate (reported beside SR, for comparison): ER's own ``metric()`` where an
     episode carries it (``er_metrics``), else the key-action approximation (``er_success``)."""
@@ -398,6 +409,7 @@ def _block(episodes: Sequence[EpisodeResult], paper_metrics: bool = True) -> dic
         "n_actions": sum(e.steps for e in episodes),
         "metrics": {name: fn(episodes).to_dict() for name, fn in METRICS.items()} if paper_metrics else {},
         "er_success": er_success_rate(episodes).to_dict(),
+        **({"premature_termination": premature_termination_rate(episodes).to_dict()} if paper_metrics else {}),
         "violations": violation_counts(episodes) if paper_metrics else {},
         **({"er_metrics": er} if (er := er_metrics_summary(episodes)) is not None else {}),
     }
@@ -418,7 +430,8 @@ def summarize(episodes: Sequence[EpisodeResult], *, paper_metrics: bool = True) 
             result files): ``metrics`` and ``violations`` are then empty, as those need the states.
 
     Returns:
-        ``{"n_episodes", "n_actions", "metrics": {SR, SPL, VAR, LR, CVR}, "er_success", "violations",
+        ``{"n_episodes", "n_actions", "metrics": {SR, SPL, VAR, LR, CVR}, "er_success", "premature_termination"
+        (with the paper metrics), "violations",
         "per_category": {category: the same block}}``; each metric is ``{"value", "ci95", "n", "unit",
         "interval"}``; ``"er_metrics"`` too where episodes carry them.
     """
