@@ -109,6 +109,13 @@ class SFTTrainSection(TrainSection):
     merger_learning_rate: float | None = Field(
         None, gt=0, description="Peak learning rate of the vision-language merger (null: learning_rate)."
     )
+    pre_encode: bool | Literal["auto"] = Field(
+        "auto",
+        description="Encode every training step once before the first step (tokens, labels, image patches, kept "
+        "in memory, ~40 KB per 112 px frame) so a step only gathers tensors and needs no data-loader worker; "
+        "false: tokenise and process the images of every batch as it is drawn (for data too big for memory); "
+        "auto: pre-encode when the estimate stays under 4 GiB.",
+    )
 
 
 class SFTStageConfig(Section):

@@ -178,19 +178,63 @@ class StepEncoder:
             for j, i in enumerate(todo):
                 known[i] = out["image_grid_thw"][j]
         grids = torch.stack([torch.as_tensor(g, dtype=torch.long) for g in known])
-        merge = self.processor.image_processor.merge_size ** 2
-        image_token = self.processor.image_token
-        text = self.prompt_text(step)
-        placeholder = "<|svll_image_placeholder|>"
-        for g in grids:
-            text = text.replace(image_token, placeholder * (int(g.prod()) // merge), 1)
-        text = text.replace(placeholder, image_token)
+        text = self._expand_image_tokens(self.prompt_text(step), grids)
         ids = torch.tensor(self.processor.tokenizer(text)["input_ids"], dtype=torch.long)
         has_pixels = torch.zeros(len(keys), dtype=torch.bool)
         has_pixels[todo] = True
         if pixel_values is None:
             pixel_values = torch.zeros(0, self._patch_dim(), dtype=torch.float32)
         return CachedPrompt(ids, (ids == self.processor.image_token_id).long(), pixel_values, grids, keys, has_pixels)
+
+    def _expand_image_tokens(self, text: str, grids: torch.Tensor) -> str:
+        """The chat text with its ``i``-th ``<|image_pad|>`` repeated ``t·h·w / merge²`` times (``grids[i]``),
+        as the processor expands it before tokenising."""
+        merge = self.processor.image_processor.merge_size ** 2
+        image_token = self.processor.image_token
+        placeholder = "<|svll_image_placeholder|>"
+        for g in grids:
+            text = text.replace(image_token, placeholder * (int(g.prod()) // merge), 1)
+        return text.replace(placeholder, image_token)
+
+    def encode_many(self, steps: list[Step], images: list[list[Image.Image]] | None = None) -> list[EncodedStep]:
+        """``[self.encode(s) for s in steps]``, tensor for tensor (tested), at a fraction of the cost.
+
+        One image-processor call for all the steps' images and one tokenizer call for all their prompts
+        (the processor's per-call overhead dominates a tiny model's step), the image tokens expanded as
+        in :meth:`encode_prompt_cached`.
+
+        Args:
+            steps: steps with actions.
+            images: the steps' images, already loaded (:func:`load_images`), or ``None`` to load them.
+        """
+        if not steps:
+            return []
+        for s in steps:
+            if not s.action:
+                raise DataError(f"episode {s.episode_id!r} step {s.step}: no action to train on", field="action")
+        loaded = images if images is not None else [load_images(s) for s in steps]
+        flat = [img for imgs in loaded for img in imgs]
+        out = self.processor.image_processor(images=flat, return_tensors="pt", **self.images_kwargs)
+        grids_all, pixels_all = out["image_grid_thw"], out["pixel_values"]
+        sizes = [int(g.prod()) for g in grids_all]
+        texts, grids, pixels = [], [], []
+        i = start = 0
+        for s, imgs in zip(steps, loaded):
+            n = len(imgs)
+            g = grids_all[i : i + n]
+            p = sum(sizes[i : i + n])
+            texts.append(self._expand_image_tokens(self.prompt_text(s), g))
+            grids.append(g)
+            pixels.append(pixels_all[start : start + p])
+            i, start = i + n, start + p
+        token_ids = self.processor.tokenizer(texts)["input_ids"]
+        encoded = []
+        for s, ids, g, pv in zip(steps, token_ids, grids, pixels):
+            prompt_ids = torch.tensor(ids, dtype=torch.long)[None]
+            mm = (prompt_ids == self.processor.image_token_id).long()
+            prompt = {"input_ids": prompt_ids, "mm_token_type_ids": mm, "pixel_values": pv, "image_grid_thw": g}
+            encoded.append(self.continue_prompt(prompt, target_text(s, use_thoughts=self.use_thoughts), s))
+        return encoded
 
     @functools.cached_property
     def settings_key(self) -> str:
@@ -274,7 +318,8 @@ def _row(item: Any, parse: Any) -> Any:
 
 @dataclass
 class SFTCollator:
-    """Steps (or dataset rows holding them) → a right-padded training batch (see :func:`pad_batch`).
+    """Steps (or dataset rows holding them, or steps already encoded) → a right-padded training batch
+    (see :func:`pad_batch`).
 
     Args:
         encoder: the step encoder.
@@ -287,9 +332,10 @@ class SFTCollator:
     targets_only: bool = False
 
     def __call__(self, items: list[Any]) -> dict[str, torch.Tensor]:
-        steps = [_row(i, Step.from_dict) for i in items]
+        # Items already encoded (svll.modeling.encoded.EncodedSteps) are padded as they are.
+        encoded = [i if isinstance(i, EncodedStep) else self.encoder.encode(_row(i, Step.from_dict)) for i in items]
         tokenizer = self.encoder.processor.tokenizer
-        batch = pad_batch([self.encoder.encode(s) for s in steps], pad_token_id=tokenizer.pad_token_id)
+        batch = pad_batch(encoded, pad_token_id=tokenizer.pad_token_id)
         if self.targets_only:
             batch["logits_to_keep"], batch["labels"] = target_window(batch["labels"])
         return batch

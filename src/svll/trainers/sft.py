@@ -15,11 +15,13 @@ from __future__ import annotations
 
 import logging
 import random
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from torch import nn
+from torch.utils.data import Dataset
 from transformers import Trainer, set_seed
 
 from svll.config import SFTStageConfig, save_config
@@ -31,6 +33,7 @@ from svll.eval.offline import predict_actions
 from svll.losses import sft_token_loss
 from svll.modeling import apply_freeze, load_model_and_processor
 from svll.modeling.collate import SFTCollator, StepEncoder
+from svll.modeling.encoded import encode_steps, estimated_bytes
 from svll.modeling.freeze import vision_tower
 from svll.trainers.args import to_training_arguments
 from svll.trainers.common import (
@@ -145,6 +148,44 @@ def split_by_episode(steps: list[Step], eval_fraction: float, seed: int) -> tupl
     return [s for s in steps if s.episode_id not in held], [s for s in steps if s.episode_id in held]
 
 
+PRE_ENCODE_AUTO_MAX_BYTES = 4 << 30
+"""``train.pre_encode: auto`` encodes the training set up front when it is estimated to take at most this."""
+
+
+def training_dataset(
+    encoder: StepEncoder, steps: list[Step], pre_encode: bool | str, *, progress: bool = True
+) -> tuple[Dataset, dict[str, Any]]:
+    """The Trainer's dataset: the steps encoded once (:func:`svll.modeling.encoded.encode_steps`), or rows
+    the collator encodes batch by batch. Both give :class:`SFTCollator` the same tensors in the same order.
+
+    Args:
+        encoder: the step encoder.
+        steps: the training steps, in order.
+        pre_encode: ``True``, ``False`` or ``"auto"`` (``train.pre_encode``; auto: when the estimate of
+            :func:`svll.modeling.encoded.estimated_bytes` is at most :data:`PRE_ENCODE_AUTO_MAX_BYTES`).
+        progress: show the encoding's progress.
+
+    Returns:
+        ``(dataset, info)``; ``info`` (for the report's ``performance``) says which path was taken, and for
+        the encoded one its memory and encoding time.
+    """
+    if pre_encode == "auto":
+        estimate = estimated_bytes(encoder, steps)
+        pre_encode = estimate <= PRE_ENCODE_AUTO_MAX_BYTES
+        if not pre_encode:
+            log.info("pre_encode auto: ~%.1f GiB estimated for %d steps, over %.0f GiB; encoding batch by batch",
+                     estimate / (1 << 30), len(steps), PRE_ENCODE_AUTO_MAX_BYTES / (1 << 30))
+    if not pre_encode:
+        return records_dataset([s.to_dict() for s in steps], [s.images for s in steps]), {"pre_encoded": False}
+    start = time.perf_counter()
+    encoded = encode_steps(encoder, steps, progress=progress)
+    seconds = time.perf_counter() - start
+    log.info("encoded %d steps in %.1f s, %.1f MiB in memory (%d with byte-coded pixels)",
+             len(encoded), seconds, encoded.nbytes / (1 << 20), encoded.n_compact)
+    return encoded, {"pre_encoded": True, "encode_s": round(seconds, 2), "encoded_mib": round(encoded.nbytes / (1 << 20), 1),
+                     "compact_steps": encoded.n_compact, "steps": len(encoded)}
+
+
 @dataclass
 class SFTResult:
     """What a stage run produced."""
@@ -194,6 +235,8 @@ def run_sft(cfg: SFTStageConfig, *, progress: bool = True) -> SFTResult:
         images_kwargs=images_kwargs(cfg.model),
     )
 
+    train_dataset, encoded_info = training_dataset(encoder, train_steps, cfg.train.pre_encode, progress=progress)
+
     # Train.
     args = to_training_arguments(cfg)
     progress_cbs = progress_callbacks(args, progress)
@@ -202,7 +245,7 @@ def run_sft(cfg: SFTStageConfig, *, progress: bool = True) -> SFTResult:
         vision_learning_rate=cfg.train.vision_learning_rate,
         merger_learning_rate=cfg.train.merger_learning_rate,
         args=args,
-        train_dataset=records_dataset([s.to_dict() for s in train_steps], [s.images for s in train_steps]),
+        train_dataset=train_dataset,
         # Logits only where a target token is predicted: the same loss, a fraction of the LM-head cost.
         data_collator=SFTCollator(encoder, targets_only=True),
         callbacks=[StopOnNonFiniteLoss(), *progress_cbs],
@@ -230,6 +273,7 @@ def run_sft(cfg: SFTStageConfig, *, progress: bool = True) -> SFTResult:
             "eval_steps": len(eval_steps),
         },
         "parameters": {"trainable": trainable.trainable, "frozen": trainable.frozen},
+        "performance": encoded_info,
         "train": {"global_step": result.global_step, "train_loss": result.training_loss},
         "losses": loss_log(trainer.state.log_history),
     }

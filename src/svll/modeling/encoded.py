@@ -1,0 +1,243 @@
+"""A training set encoded once: every step's tokens, labels, image grids and pixels, before the first step.
+
+The per-step collator (:class:`svll.modeling.collate.SFTCollator` on dataset rows) decodes the step's
+PNGs, renders the chat prompt, tokenises it and runs the image processor on every batch, every
+epoch; on a 2-core CPU with a tiny model that was over a third of a training step. :func:`encode_steps`
+does it once per step with the very same :meth:`StepEncoder.encode <svll.modeling.collate.StepEncoder.encode>`
+and keeps the result in memory (:class:`EncodedSteps`), so a batch is a gather and a pad: the same
+tensors, hence the same losses, as the per-step path (tests/modeling/test_encoded.py).
+
+Memory: pixel patches are the bulk (a 112 px frame is 64 patches x 1176 floats, 301 KB in fp32). They
+are kept losslessly in :class:`CompactPixels`: a frame's patches repeat it ``temporal_patch_size``
+times, and a channel holds at most 256 distinct values (the processor maps 8-bit pixels through one
+affine map per channel), so one byte per pixel and channel plus a 256-entry table per channel give the
+processor's float32 patches back bit for bit. That is ~38 KB per 112 px frame (an eighth), and every
+step is checked on the way in: a step whose patches do not fit the scheme (another processor, resampled
+floats) is kept as float32. :attr:`EncodedSteps.nbytes` reports the total.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from PIL import Image
+from torch.utils.data import Dataset
+
+from svll.data.records import Step
+from svll.modeling.collate import EncodedStep, StepEncoder, load_images
+from svll.progress import progress_bar
+
+__all__ = ["CompactPixels", "EncodedSteps", "compact_pixels", "encode_steps", "estimated_bytes"]
+
+
+@dataclass(frozen=True)
+class CompactPixels:
+    """Pixel patches ``(P, C·T·ps·ps)`` stored as per-channel byte codes (lossless, see :func:`compact_pixels`).
+
+    Attributes:
+        codes: ``(P, C, ps, ps)`` uint8, each pixel's index into its channel's table.
+        table: ``(C, 256)`` float32, the channel's distinct values.
+        temporal: ``T``, how many times each patch repeats its frame.
+    """
+
+    codes: torch.Tensor
+    table: torch.Tensor
+    temporal: int
+
+    def decode(self) -> torch.Tensor:
+        """The patches ``(P, C·T·ps·ps)`` float32, exactly as the image processor gave them."""
+        p, c = self.codes.shape[:2]
+        frame = torch.take(self.table, self.codes.long() + _offsets(c))  # (P, C, ps, ps)
+        return frame.unsqueeze(2).expand(p, c, self.temporal, *frame.shape[2:]).reshape(p, -1)
+
+    @property
+    def nbytes(self) -> int:
+        return self.codes.numel() + self.table.numel() * self.table.element_size()
+
+
+def _frames(pixel_values: torch.Tensor, channels: int, temporal: int) -> torch.Tensor | None:
+    """``(P, C, ps, ps)``: each patch's frame, if the ``T`` temporal copies of every patch are equal."""
+    if pixel_values.dtype != torch.float32 or pixel_values.dim() != 2 or pixel_values.size(0) == 0:
+        return None
+    p, d = pixel_values.shape
+    side = int(round((d // (channels * temporal)) ** 0.5))
+    if side * side * channels * temporal != d:
+        return None
+    x = pixel_values.view(p, channels, temporal, side, side)
+    frame = x[:, :, 0]
+    if not all(torch.equal(frame, x[:, :, t]) for t in range(1, temporal)):
+        return None
+    return frame
+
+
+def _source_codes(images: Sequence[Image.Image], grids: torch.Tensor, patch: int, merge: int) -> torch.Tensor | None:
+    """The images' own 8-bit pixels ``(P, C, ps, ps)`` in the processor's patch order, or ``None`` when an
+    image was resized (its size is not its patch grid's)."""
+    out = []
+    for img, (_, gh, gw) in zip(images, grids.tolist()):
+        if img.mode != "RGB" or img.size != (gw * patch, gh * patch):
+            return None
+        a = torch.from_numpy(np.array(img)).permute(2, 0, 1)  # (C, H, W), a writable copy
+        a = a.reshape(3, gh // merge, merge, patch, gw // merge, merge, patch).permute(1, 4, 2, 5, 0, 3, 6)
+        out.append(a.reshape(gh * gw, 3, patch, patch))
+    return torch.cat(out) if len(out) == len(grids) else None
+
+
+def compact_pixels(
+    pixel_values: torch.Tensor,
+    *,
+    channels: int,
+    temporal: int,
+    images: Sequence[Image.Image] | None = None,
+    grids: torch.Tensor | None = None,
+    patch: int = 14,
+    merge: int = 2,
+) -> CompactPixels | None:
+    """Byte codes of ``pixel_values`` ``(P, C·T·ps·ps)`` if they decode to it bit for bit, else ``None``.
+
+    A row is one patch laid out as the model's patch embedding reads it, ``(C, T, ps, ps)``. The
+    scheme holds when the ``T`` temporal copies are equal (a still image) and no channel has more than
+    256 distinct values. The codes are the source images' own 8-bit pixels when they are given and were
+    not resized (cheap), else each channel's distinct values (``torch.unique``); either way the decoded
+    tensor is compared with the original before it is trusted.
+
+    Args:
+        pixel_values: the image processor's patches of a step's images.
+        channels: ``C``; temporal: ``T``.
+        images: the step's RGB images the patches were made from (optional).
+        grids: their ``(N, 3)`` patch grids; patch: ``ps``; merge: the merger's window side.
+    """
+    frame = _frames(pixel_values, channels, temporal)
+    if frame is None:
+        return None
+    p = frame.size(0)
+    codes = None
+    if images is not None and grids is not None and channels == 3:
+        codes = _source_codes(images, grids, patch, merge)
+        if codes is not None and codes.shape != frame.shape:
+            codes = None
+    if codes is not None:
+        table = torch.zeros(channels * 256, dtype=torch.float32)
+        table.index_put_(((codes.long() + _offsets(channels)).flatten(),), frame.flatten())
+        table = table.view(channels, 256)
+    else:
+        codes = torch.empty(p, channels, *frame.shape[2:], dtype=torch.uint8)
+        table = torch.zeros(channels, 256, dtype=torch.float32)
+        for c in range(channels):
+            values, inverse = torch.unique(frame[:, c], return_inverse=True)
+            if values.numel() > 256:
+                return None
+            table[c, : values.numel()] = values
+            codes[:, c] = inverse.to(torch.uint8)
+    packed = CompactPixels(codes.contiguous(), table, temporal)
+    # Bit for bit (== would let -0.0 stand for 0.0).
+    if not torch.equal(packed.decode().view(torch.int32), pixel_values.view(torch.int32)):
+        return None
+    return packed
+
+
+def _offsets(channels: int) -> torch.Tensor:
+    return (torch.arange(channels) * 256).view(1, channels, 1, 1)
+
+
+@dataclass(frozen=True)
+class _Stored:
+    """One encoded step as kept in memory: the token tensors and the pixels (compact or float32)."""
+
+    input_ids: torch.Tensor
+    labels: torch.Tensor
+    mm_token_type_ids: torch.Tensor
+    pixels: CompactPixels | torch.Tensor
+    image_grid_thw: torch.Tensor
+    prompt_length: int
+
+    @property
+    def nbytes(self) -> int:
+        tokens = sum(t.numel() * t.element_size() for t in (self.input_ids, self.labels, self.mm_token_type_ids))
+        pix = self.pixels.nbytes if isinstance(self.pixels, CompactPixels) else (
+            self.pixels.numel() * self.pixels.element_size())
+        return tokens + pix + self.image_grid_thw.numel() * self.image_grid_thw.element_size()
+
+
+def _store(e: EncodedStep, layout: dict[str, int], images: Sequence[Image.Image] | None = None) -> _Stored:
+    compact = compact_pixels(e.pixel_values, images=images, grids=e.image_grid_thw, **layout)
+    # Token tensors are cloned out of the processor's batch tensors, which they would otherwise keep alive.
+    return _Stored(e.input_ids.clone(), e.labels.clone(), e.mm_token_type_ids.clone(),
+                   compact if compact is not None else e.pixel_values.clone(), e.image_grid_thw.clone(),
+                   e.prompt_length)
+
+
+class EncodedSteps(Dataset):
+    """The training steps, encoded: item ``i`` is step ``i``'s :class:`~svll.modeling.collate.EncodedStep`.
+
+    A map-style dataset of the same length and order as the steps it was built from, so the Trainer's
+    sampler draws the same batches as from the row dataset (and a resumed run skips them alike);
+    :class:`~svll.modeling.collate.SFTCollator` pads the items it yields without encoding them again.
+
+    Attributes:
+        n_compact: steps whose pixels are kept as byte codes (the rest as float32).
+    """
+
+    def __init__(self, stored: Sequence[_Stored]) -> None:
+        self._items = list(stored)
+        self.n_compact = sum(isinstance(s.pixels, CompactPixels) for s in self._items)
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __getitem__(self, i: int) -> EncodedStep:
+        s = self._items[i]
+        pixels = s.pixels.decode() if isinstance(s.pixels, CompactPixels) else s.pixels
+        return EncodedStep(s.input_ids, s.labels, s.mm_token_type_ids, pixels, s.image_grid_thw, s.prompt_length)
+
+    @property
+    def nbytes(self) -> int:
+        """Memory the encoded steps hold (tokens, labels, grids and pixels)."""
+        return sum(s.nbytes for s in self._items)
+
+
+def _patch_layout(encoder: StepEncoder) -> dict[str, int]:
+    ip = encoder.processor.image_processor
+    return {"channels": 3, "temporal": int(getattr(ip, "temporal_patch_size", 2) or 1),
+            "patch": int(getattr(ip, "patch_size", 14)), "merge": int(getattr(ip, "merge_size", 2))}
+
+
+ENCODE_CHUNK = 64
+"""Steps per :meth:`StepEncoder.encode_many` call."""
+
+
+def _encode_chunk(encoder: StepEncoder, steps: Sequence[Step], layout: dict[str, int]) -> list[_Stored]:
+    images = [load_images(s) for s in steps]
+    encoded = encoder.encode_many(list(steps), images=images)
+    return [_store(e, layout, imgs) for e, imgs in zip(encoded, images)]
+
+
+def estimated_bytes(encoder: StepEncoder, steps: Sequence[Step], *, sample: int = 16) -> int:
+    """Memory :func:`encode_steps` would take for ``steps``, from the first ``sample`` of them."""
+    if not steps:
+        return 0
+    head = _encode_chunk(encoder, steps[:sample], _patch_layout(encoder))
+    return int(sum(s.nbytes for s in head) / len(head) * len(steps))
+
+
+def encode_steps(encoder: StepEncoder, steps: Sequence[Step], *, progress: bool = True) -> EncodedSteps:
+    """Encode every step once (:meth:`StepEncoder.encode_many`), with a progress bar / line ``encode``.
+
+    Raises:
+        DataError: a step without an action, an unreadable image or a step over ``max_length``,
+            naming the episode and step (as the per-step collator would at its batch).
+    """
+    layout = _patch_layout(encoder)
+    stored: list[_Stored] = []
+    bar = progress_bar(total=len(steps), desc="encode", unit="step", enabled=progress)
+    try:
+        for k in range(0, len(steps), ENCODE_CHUNK):
+            chunk = steps[k : k + ENCODE_CHUNK]
+            stored.extend(_encode_chunk(encoder, chunk, layout))
+            bar.update(len(chunk))
+    finally:
+        bar.close()
+    return EncodedSteps(stored)
