@@ -17,8 +17,12 @@ config→args function: fp32, no gradient checkpointing, constant learning rate)
   ``SFTCollator`` batches (the same prompt text, labels on the action + ``<|im_end|>`` only), so the
   two losses can be compared number for number.
 - svll: the Stage 2 trainer as ``svll.trainers.sft.run_sft`` builds it (``freeze_vision_encoder``,
-  which runs the frozen encoder under ``no_grad``; ``SFTCollator(targets_only=True)``, logits only at
-  the positions that predict a target token), from ``configs/tiny/stage2.yaml``.
+  which runs the frozen encoder under ``no_grad``; the training steps encoded once before the first
+  step, ``train.pre_encode``, so a step gathers and pads tensors; ``SFTCollator(targets_only=True)``,
+  logits only at the positions that predict a target token), from ``configs/tiny/stage2.yaml``. trl
+  keeps its per-step collation. svll's encoding pass is printed; the ``amortised`` ratio adds it
+  spread over the run's steps (the worst case: this run is one epoch, where the encoding is all the
+  collation trl does; the demo trains ~4-8 epochs).
 
 Steps are timed (both trainers in lockstep, one step each in turn) and memory measured as in
 ``bdpo_vs_trl.py``. Every step's images are distinct
@@ -30,8 +34,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 import tempfile
+import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -41,6 +47,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bdpo_vs_trl import HISTORY_ACTIONS, REPO, alternate, make_images, run_pair, setup_device  # noqa: E402
 
 ER_SAMPLE = REPO / "tests" / "assets" / "er_sample" / "train.json"
+ENCODE_SECONDS: list[float] = []
+"""svll's one-time encoding of each run's training steps (``train.pre_encode``), before its first step."""
 
 
 def make_steps(out: Path, n: int, image_size: int, history: int) -> Path:
@@ -100,7 +108,6 @@ def build_svll(cfg: Any) -> Any:
     from svll.modeling.collate import SFTCollator
     from svll.trainers import sft
     from svll.trainers.args import to_training_arguments
-    from svll.trainers.common import records_dataset
 
     set_seed(cfg.seed)
     model, processor = load_model_and_processor(cfg.model.name_or_path, dtype=cfg.model.dtype)
@@ -108,11 +115,14 @@ def build_svll(cfg: Any) -> Any:
     steps, encoder = _steps_and_encoder(cfg, processor)
     args = to_training_arguments(cfg)
     args.disable_tqdm = True
-    trainer_cls = getattr(sft, "SFTTrainer", None) or __import__("transformers").Trainer
-    return trainer_cls(
+    # The training set encoded once, as run_sft does by default (train.pre_encode); timed apart.
+    start = time.perf_counter()
+    dataset, _ = sft.training_dataset(encoder, steps, cfg.train.pre_encode, progress=False)
+    ENCODE_SECONDS.append(time.perf_counter() - start)
+    return sft.SFTTrainer(
         model=model,
         args=args,
-        train_dataset=records_dataset([s.to_dict() for s in steps], [s.images for s in steps]),
+        train_dataset=dataset,
         data_collator=SFTCollator(encoder, targets_only=True),
     )
 
@@ -167,7 +177,10 @@ def measure(model_dir: Path, work: Path, a: argparse.Namespace) -> dict[str, Any
         builders = {"trl": lambda: build_trl(cfg, a.trl_collator), "svll": lambda: build_svll(cfg)}
         return run_pair(builders if first == "trl" else dict(reversed(list(builders.items()))), ra)
 
+    ENCODE_SECONDS.clear()
     trl, svll = alternate(pair, a.rounds)
+    encode_s = statistics.median(ENCODE_SECONDS) if ENCODE_SECONDS else 0.0
+    n_steps = ra.warmup + ra.steps + 1
     m = min(len(trl["losses"]), len(svll["losses"]))
     diffs = [abs(x - y) for x, y in zip(trl["losses"][:m], svll["losses"][:m])]
     return {
@@ -176,6 +189,8 @@ def measure(model_dir: Path, work: Path, a: argparse.Namespace) -> dict[str, Any
         "trl": trl,
         "svll": svll,
         "ratio_step_time": svll["step_s"] / trl["step_s"],
+        "encode_s": encode_s,
+        "ratio_step_time_amortised": (svll["step_s"] + encode_s / n_steps) / trl["step_s"],
         "ratio_peak_mem": svll["peak_mem"] / trl["peak_mem"] if trl["peak_mem"] else float("nan"),
         "loss_first": (trl["losses"][0], svll["losses"][0]),
         "loss_max_abs_diff": max(diffs) if diffs else float("nan"),
@@ -233,7 +248,8 @@ def main(argv: list[str] | None = None) -> int:
         print(report_row(r), flush=True)
     for r in results:
         print(f"# {r['image_size']} px, history {r['history']}: median step per round trl {r['trl']['round_step_s']}, "
-              f"svll {r['svll']['round_step_s']}")
+              f"svll {r['svll']['round_step_s']}; svll's encoding pass {r['encode_s']:.2f} s, ratio amortised over "
+              f"one epoch {r['ratio_step_time_amortised']:.3f}")
     if a.json:
         Path(a.json).write_text(json.dumps(results, indent=2, default=str) + "\n")
     bad = [r for r in results if a.trl_collator == "svll" and not r["loss_max_abs_diff"] < 1e-4 * abs(r["loss_first"][0])]

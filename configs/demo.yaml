@@ -8,6 +8,8 @@
 # Direct Stage 2 recipe: 0.59 -> 0.67 next-action accuracy from 4,000 to 8,000 steps), so Stage 2 gets
 # most of the 20 minutes: Stage 1 1,500 steps, Stage 2 and Direct Stage 2 3,500 each (the CPU's speed
 # varies: a run with 2,500 / 4,000 / 4,000 took 21 min with the install). Measured: README "Measured".
+# Stages 1-2 encode their training steps once before the first step (train.pre_encode, auto: ~0.3 GB here),
+# so a step only gathers tensors and no data-loader worker is needed (benchmarks/train_throughput.py).
 # Every value is a knob: override any key as key=value, e.g.
 #   svll pipeline --config configs/demo.yaml stage2.overrides.train.max_steps=1000 eval.episodes=100
 output_dir: runs/demo
@@ -27,7 +29,7 @@ stage1:
     prompt: {system: "Next action."}     # the built-in system text is ~80 of ~170 prompt tokens
     data: {eval_fraction: 0.05}          # held-out training episodes for next-action accuracy
     train: {max_steps: 1500, batch_size: 8, learning_rate: 2.0e-3, warmup_ratio: 0.05, lr_scheduler: cosine,
-            logging_steps: 100, save_steps: 1000, save_total_limit: 1, dataloader_workers: 1}
+            logging_steps: 100, save_steps: 1000, save_total_limit: 1, dataloader_workers: 0}
 stage2:
   config: configs/tiny/stage2.yaml
   overrides:
@@ -35,7 +37,7 @@ stage2:
     prompt: {system: "Next action."}
     data: {eval_fraction: 0.05}
     train: {max_steps: 3500, batch_size: 8, learning_rate: 2.0e-3, warmup_ratio: 0.05, lr_scheduler: cosine,
-            logging_steps: 100, save_steps: 1000, save_total_limit: 1, dataloader_workers: 1}
+            logging_steps: 100, save_steps: 1000, save_total_limit: 1, dataloader_workers: 0}
 direct_stage2:
   overrides: {}            # the ablation differs from Stage 2 only in starting from the base
 prefs:

@@ -1,4 +1,4 @@
-"""The benchmarks that judge the simulator: the vision-necessity benchmark end to end at a toy size (it
+"""The benchmarks that judge the simulator and the trainers: train_throughput.py in its quick mode; the vision-necessity benchmark end to end at a toy size (it
 trains both arms, scores them closed-loop and teacher-forced, and prints the ratio line the README
 quotes), and the blind baselines (the lookup tables and the probing script)."""
 
@@ -137,3 +137,14 @@ def test_blind_baseline_prints_every_policy(tmp_path):
     rows = [line.split()[:2] for line in out.stdout.splitlines()]
     for row in (["exact", "greedy"], ["roles", "retry"], ["script", "attempted"], ["script", "executed"]):
         assert row in rows, out.stdout
+
+
+def test_train_throughput_runs_both_ways_and_prints_the_ratio():
+    # The quick mode: 12 episodes, 12 steps of the demo's Stage 2 each way; the loss curves must agree.
+    out = subprocess.run([sys.executable, str(REPO / "benchmarks" / "train_throughput.py"), "--quick"],
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "loss curves identical: True" in out.stdout, out.stdout[-2000:]
+    ratio = [line for line in out.stdout.splitlines() if line.startswith("ratio_steps_per_second=")]
+    assert len(ratio) == 1 and float(ratio[0].split("=")[1]) > 0
+    assert "round 0 old: 12 steps" in out.stdout and "round 0 new: 12 steps" in out.stdout

@@ -156,3 +156,36 @@ def test_tower_rates_for_frozen_parts_are_config_errors(tiny_model_dir, tmp_path
         _cfg("stage2", tiny_model_dir, tmp_path, "freeze.train_merger=false", "train.merger_learning_rate=1e-3")
     with pytest.raises(ConfigError, match="vision_learning_rate"):  # Stage 3 trains a LoRA adapter only
         load_config(REPO / "configs" / "tiny" / "stage3.yaml", ["train.vision_learning_rate=1e-3"], stage="stage3")
+
+
+@pytest.mark.parametrize("stage", ["stage1", "stage2"])
+def test_pre_encoded_training_follows_the_per_step_collators_curve(tiny_model_dir, tmp_path, stage):
+    # Stage 1: spatial filter, blocked history; both: an eval split and a cap on the steps. Same seed, same
+    # batches: the same losses at every step and the same weights.
+    runs = {}
+    for pre in ("true", "false"):
+        out = tmp_path / pre
+        cfg = _cfg(stage, tiny_model_dir, out, "train.max_steps=6", "data.max_samples=24", "data.eval_fraction=0.05",
+                   "train.batch_size=4", f"train.pre_encode={pre}", "seed=3")
+        report = run_sft(cfg, progress=False).report
+        runs[pre] = ([e["loss"] for e in report["losses"]], _weights(out), report)
+    (a, wa, ra), (b, wb, rb) = runs["true"], runs["false"]
+    assert len(a) == 6 and a == b
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert ra["performance"]["pre_encoded"] and not rb["performance"]["pre_encoded"]
+    assert ra["performance"]["steps"] == ra["data"]["train_steps"] == 24
+    assert ra["eval"] == rb["eval"]
+
+
+def test_pre_encode_auto_falls_back_to_per_step_collation_over_its_memory_bound(tiny, sample_steps, monkeypatch):
+    from svll.modeling.collate import StepEncoder
+    from svll.modeling.encoded import EncodedSteps
+    from svll.trainers import sft
+
+    enc = StepEncoder(tiny[1], history="full")
+    dataset, info = sft.training_dataset(enc, sample_steps[:8], "auto", progress=False)
+    assert isinstance(dataset, EncodedSteps) and info["pre_encoded"]
+    monkeypatch.setattr(sft, "PRE_ENCODE_AUTO_MAX_BYTES", 1000)
+    dataset, info = sft.training_dataset(enc, sample_steps[:8], "auto", progress=False)
+    assert not isinstance(dataset, EncodedSteps) and info == {"pre_encoded": False}
+    assert len(dataset) == 8

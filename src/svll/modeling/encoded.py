@@ -113,30 +113,28 @@ def compact_pixels(
     frame = _frames(pixel_values, channels, temporal)
     if frame is None:
         return None
-    p = frame.size(0)
-    codes = None
     if images is not None and grids is not None and channels == 3:
         codes = _source_codes(images, grids, patch, merge)
-        if codes is not None and codes.shape != frame.shape:
-            codes = None
-    if codes is not None:
-        table = torch.zeros(channels * 256, dtype=torch.float32)
-        table.index_put_(((codes.long() + _offsets(channels)).flatten(),), frame.flatten())
-        table = table.view(channels, 256)
-    else:
-        codes = torch.empty(p, channels, *frame.shape[2:], dtype=torch.uint8)
-        table = torch.zeros(channels, 256, dtype=torch.float32)
-        for c in range(channels):
-            values, inverse = torch.unique(frame[:, c], return_inverse=True)
-            if values.numel() > 256:
-                return None
-            table[c, : values.numel()] = values
-            codes[:, c] = inverse.to(torch.uint8)
-    packed = CompactPixels(codes.contiguous(), table, temporal)
-    # Bit for bit (== would let -0.0 stand for 0.0).
-    if not torch.equal(packed.decode().view(torch.int32), pixel_values.view(torch.int32)):
-        return None
-    return packed
+        if codes is not None and codes.shape == frame.shape:
+            table = torch.zeros(channels * 256, dtype=torch.float32)
+            table.index_put_(((codes.long() + _offsets(channels)).flatten(),), frame.flatten())
+            packed = _checked(CompactPixels(codes.contiguous(), table.view(channels, 256), temporal), pixel_values)
+            if packed is not None:
+                return packed
+    codes = torch.empty(frame.shape, dtype=torch.uint8)
+    table = torch.zeros(channels, 256, dtype=torch.float32)
+    for c in range(channels):
+        values, inverse = torch.unique(frame[:, c], return_inverse=True)
+        if values.numel() > 256:
+            return None
+        table[c, : values.numel()] = values
+        codes[:, c] = inverse.to(torch.uint8)
+    return _checked(CompactPixels(codes, table, temporal), pixel_values)
+
+
+def _checked(packed: CompactPixels, pixel_values: torch.Tensor) -> CompactPixels | None:
+    """``packed`` if it decodes to ``pixel_values`` bit for bit (``==`` would let -0.0 stand for 0.0)."""
+    return packed if torch.equal(packed.decode().view(torch.int32), pixel_values.view(torch.int32)) else None
 
 
 def _offsets(channels: int) -> torch.Tensor:
