@@ -2,6 +2,7 @@
 
     python benchmarks/train_throughput.py                     # 100 episodes, 400 steps, 2 rounds
     python benchmarks/train_throughput.py --episodes 1000 --steps 3500 --rounds 1   # the demo's size
+    python benchmarks/train_throughput.py --parallel 2        # two new-way stages at once on the 2 cores
     python benchmarks/train_throughput.py --quick             # a smoke run (tests/test_benchmarks.py)
 
 Both ways run ``svll.trainers.sft.run_sft`` on the Direct Stage 2 config that ``configs/demo.yaml``
@@ -15,7 +16,9 @@ episodes (train split, seeds 0..N-1, generated here), with the same seed:
 - new: the demo's settings now (``train.pre_encode`` on, no data-loader worker): the training steps
   encoded once before the first step, a batch only gathered and padded.
 
-A run's time is the whole stage as the pipeline runs it (model and data loading, the encoding, the
+``--parallel 2`` runs two new-way stages at once, one process each (Stage 2 beside Direct Stage 2, as
+the pipeline's ``jobs:`` schedules them), and sums their steps per second; the old way still runs one
+stage at a time with its worker, as the demo did. A run's time is the whole stage as the pipeline runs it (model and data loading, the encoding, the
 training loop, saving), so the new way pays for its encoding here. Keep ``steps x 8 / train steps``
 (epochs) near the demo's (3,500 x 8 over ~6,800 steps: ~4) for a fair share of encoding; the default
 is 400 steps over ~680 (100 episodes). The two ways alternate over ``--rounds`` (swapping who goes
@@ -74,6 +77,33 @@ def run_way(base: Path, train_file: Path, work: Path, a: argparse.Namespace, way
             "performance": report.get("performance", {}), "train_steps": report["data"]["train_steps"]}
 
 
+def _child(queue: Any, args: tuple[Any, ...]) -> None:
+    queue.put(run_way(*args))
+
+
+def run_parallel(base: Path, train_file: Path, work: Path, a: argparse.Namespace, way: str, r: int) -> dict[str, Any]:
+    """``a.parallel`` runs of ``way`` at once, one process each (as the pipeline's ``jobs:`` runs Stage 2 and Direct
+    Stage 2 side by side); ``s`` is the wall time until the last ends, ``steps`` their sum."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    queue = ctx.Queue()
+    procs = [ctx.Process(target=_child, args=(queue, (base, train_file, work, a, way, r * 100 + j)))
+             for j in range(a.parallel)]
+    start = time.perf_counter()
+    for p in procs:
+        p.start()
+    results = [queue.get() for _ in procs]
+    for p in procs:
+        p.join()
+    seconds = time.perf_counter() - start
+    if any(p.exitcode for p in procs):
+        raise SystemExit(f"a {way} run failed")
+    return {"s": seconds, "steps": sum(x["steps"] for x in results), "losses": results[0]["losses"],
+            "performance": results[0]["performance"], "train_steps": results[0]["train_steps"],
+            "each_s": [x["s"] for x in results]}
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=100, help="train-split simulator episodes")
@@ -81,6 +111,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--rounds", type=int, default=2, help="runs of each way (alternating who goes first)")
     p.add_argument("--logging-steps", type=int, default=50, help="loss log interval (the curves are compared)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (the demo: 1)")
+    p.add_argument("--parallel", type=int, default=1,
+                   help="new-way runs at once, one process each (2: Stage 2 beside Direct Stage 2 on both cores); "
+                        "the old way runs alone, as the demo ran its stages one after the other")
     p.add_argument("--quick", action="store_true", help="a smoke run: 12 episodes, 12 steps, 1 round")
     p.add_argument("--json", help="also write the results here")
     p.add_argument("overrides", nargs="*", help="extra stage overrides for both ways, e.g. train.batch_size=4")
@@ -113,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
         runs: dict[str, list[dict[str, Any]]] = {"old": [], "new": []}
         for r in range(a.rounds):
             for way in (("old", "new") if r % 2 == 0 else ("new", "old")):
-                res = run_way(base, work / "data" / "train.json", work, a, way, r)
+                run = run_parallel if way == "new" and a.parallel > 1 else run_way
+                res = run(base, work / "data" / "train.json", work, a, way, r)
                 runs[way].append(res)
                 perf = res["performance"]
                 enc = f", encoding {perf['encode_s']:.1f} s, {perf['encoded_mib']:.0f} MiB" if perf.get("pre_encoded") else ""
@@ -122,10 +156,11 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         shutil.rmtree(work, ignore_errors=True)
     med = {w: statistics.median(x["s"] for x in rs) for w, rs in runs.items()}
-    sps = {w: a.steps / med[w] for w in med}
+    sps = {w: statistics.median(x["steps"] / x["s"] for x in rs) for w, rs in runs.items()}
     same = all(x["losses"] == runs["old"][0]["losses"] for rs in runs.values() for x in rs)
-    print(f"# median stage time: old {med['old']:.1f} s ({sps['old']:.2f} steps/s), new {med['new']:.1f} s "
-          f"({sps['new']:.2f} steps/s); loss curves identical: {same}")
+    together = f" ({a.parallel} runs at once, steps/s summed)" if a.parallel > 1 else ""
+    print(f"# median: old {med['old']:.1f} s ({sps['old']:.2f} steps/s), new {med['new']:.1f} s "
+          f"({sps['new']:.2f} steps/s){together}; loss curves identical: {same}")
     if a.json:
         Path(a.json).write_text(json.dumps({"runs": runs, "median_s": med, "args": vars(a)}, indent=2) + "\n")
     print(f"ratio_steps_per_second={sps['new'] / sps['old']:.3f}")
