@@ -32,7 +32,7 @@ def _same(a, b):
 def test_encode_many_is_encode_step_for_step(tiny, sample_steps, kw):
     _, processor = tiny
     enc = StepEncoder(processor, **kw)
-    steps = sample_steps[:20] if not kw.get("use_thoughts") else sample_steps[:6]
+    steps = sample_steps[:20] if not kw.get("use_thoughts") else sample_steps[12:18]
     assert any(len(s.images) > 1 for s in steps)  # multi-image steps are among them
     for a, b in zip([enc.encode(s) for s in steps], enc.encode_many(steps), strict=True):
         _same(a, b)
