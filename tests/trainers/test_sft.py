@@ -189,3 +189,8 @@ def test_pre_encode_auto_falls_back_to_per_step_collation_over_its_memory_bound(
     dataset, info = sft.training_dataset(enc, sample_steps[:8], "auto", progress=False)
     assert not isinstance(dataset, EncodedSteps) and info == {"pre_encoded": False}
     assert len(dataset) == 8
+    # Fewer draws than steps (less than an epoch): encoding all of them would cost more than it saves.
+    monkeypatch.setattr(sft, "PRE_ENCODE_AUTO_MAX_BYTES", 4 << 30)
+    assert not sft.training_dataset(enc, sample_steps[:8], "auto", draws=7, progress=False)[1]["pre_encoded"]
+    assert sft.training_dataset(enc, sample_steps[:8], "auto", draws=8, progress=False)[1]["pre_encoded"]
+    assert sft.training_dataset(enc, sample_steps[:8], True, draws=1, progress=False)[1]["pre_encoded"]

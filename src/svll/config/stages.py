@@ -114,7 +114,8 @@ class SFTTrainSection(TrainSection):
         description="Encode every training step once before the first step (tokens, labels, image patches, kept "
         "in memory, ~40 KB per 112 px frame) so a step only gathers tensors and needs no data-loader worker; "
         "false: tokenise and process the images of every batch as it is drawn (for data too big for memory); "
-        "auto: pre-encode when the estimate stays under 4 GiB.",
+        "auto: pre-encode when the run draws every step at least once on average (max_steps x batch >= steps) and "
+        "the estimate stays under 4 GiB.",
     )
 
 

@@ -14,6 +14,7 @@ stays the model's own (``benchmarks/sft_vs_trl.py`` measures the step against tr
 from __future__ import annotations
 
 import logging
+import math
 import random
 import time
 from dataclasses import dataclass
@@ -153,7 +154,7 @@ PRE_ENCODE_AUTO_MAX_BYTES = 4 << 30
 
 
 def training_dataset(
-    encoder: StepEncoder, steps: list[Step], pre_encode: bool | str, *, progress: bool = True
+    encoder: StepEncoder, steps: list[Step], pre_encode: bool | str, *, draws: int | None = None, progress: bool = True
 ) -> tuple[Dataset, dict[str, Any]]:
     """The Trainer's dataset: the steps encoded once (:func:`svll.modeling.encoded.encode_steps`), or rows
     the collator encodes batch by batch. Both give :class:`SFTCollator` the same tensors in the same order.
@@ -161,14 +162,20 @@ def training_dataset(
     Args:
         encoder: the step encoder.
         steps: the training steps, in order.
-        pre_encode: ``True``, ``False`` or ``"auto"`` (``train.pre_encode``; auto: when the estimate of
-            :func:`svll.modeling.encoded.estimated_bytes` is at most :data:`PRE_ENCODE_AUTO_MAX_BYTES`).
+        pre_encode: ``True``, ``False`` or ``"auto"`` (``train.pre_encode``; auto: when the run draws every
+            step at least once on average — ``draws >= len(steps)``, else encoding them all costs more than
+            it saves — and the estimate of :func:`svll.modeling.encoded.estimated_bytes` is at most
+            :data:`PRE_ENCODE_AUTO_MAX_BYTES`).
+        draws: how many steps the run will draw (optimizer steps x global batch); ``None``: unknown.
         progress: show the encoding's progress.
 
     Returns:
         ``(dataset, info)``; ``info`` (for the report's ``performance``) says which path was taken, and for
         the encoded one its memory and encoding time.
     """
+    if pre_encode == "auto" and draws is not None and draws < len(steps):
+        log.info("pre_encode auto: %d steps drawn of %d, less than one epoch; encoding batch by batch", draws, len(steps))
+        pre_encode = False
     if pre_encode == "auto":
         estimate = estimated_bytes(encoder, steps)
         pre_encode = estimate <= PRE_ENCODE_AUTO_MAX_BYTES
@@ -235,10 +242,12 @@ def run_sft(cfg: SFTStageConfig, *, progress: bool = True) -> SFTResult:
         images_kwargs=images_kwargs(cfg.model),
     )
 
-    train_dataset, encoded_info = training_dataset(encoder, train_steps, cfg.train.pre_encode, progress=progress)
-
     # Train.
     args = to_training_arguments(cfg)
+    t = cfg.train
+    draws = (t.max_steps * t.batch_size * t.grad_accum * args.world_size if t.max_steps > 0
+             else math.ceil(t.epochs * len(train_steps)))
+    train_dataset, encoded_info = training_dataset(encoder, train_steps, t.pre_encode, draws=draws, progress=progress)
     progress_cbs = progress_callbacks(args, progress)
     trainer = SFTTrainer(
         model=model,
