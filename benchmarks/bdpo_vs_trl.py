@@ -251,12 +251,14 @@ def profiled_peak_bytes(prof: Any) -> int:
 
 
 def cache_bytes(trainer: Any) -> int:
-    """Memory svll keeps between steps that trl does not: the image-embedding cache, the reference table."""
+    """Memory svll keeps between steps that trl does not: the image-embedding cache, the reference table, the
+    encoded training set (Stages 1-2, ``train.pre_encode``)."""
     cache = getattr(trainer, "image_cache", None)
     total = sum(t.numel() * t.element_size() for t in cache._embeds.values()) if cache is not None else 0
-    if "ref_chosen_logps" in trainer.train_dataset.column_names:
-        total += 2 * 4 * len(trainer.train_dataset)
-    return total
+    dataset = trainer.train_dataset
+    if "ref_chosen_logps" in getattr(dataset, "column_names", ()):
+        total += 2 * 4 * len(dataset)
+    return total + int(getattr(dataset, "nbytes", 0))
 
 
 def build_trl(cfg: Any, collator_mode: str) -> Any:

@@ -9,6 +9,9 @@ Cost (DESIGN §8): the frozen vision encoder runs under ``no_grad`` (``freeze_vi
 the collator's ``logits_to_keep`` sends only the positions that predict a target token through the
 LM head — a handful per step against a prompt of hundreds of image and text tokens — while the loss
 stays the model's own (``benchmarks/sft_vs_trl.py`` measures the step against trl's ``SFTTrainer``).
+The training steps are encoded once before the first step (``train.pre_encode``,
+:func:`training_dataset`), so a step gathers and pads tensors instead of tokenising and processing
+images (``benchmarks/train_throughput.py`` measures the stage against per-step collation).
 """
 
 from __future__ import annotations
