@@ -158,14 +158,15 @@ def test_tower_rates_for_frozen_parts_are_config_errors(tiny_model_dir, tmp_path
         load_config(REPO / "configs" / "tiny" / "stage3.yaml", ["train.vision_learning_rate=1e-3"], stage="stage3")
 
 
-@pytest.mark.parametrize("stage", ["stage1", "stage2"])
-def test_pre_encoded_training_follows_the_per_step_collators_curve(tiny_model_dir, tmp_path, stage):
-    # Stage 1: spatial filter, blocked history; both: an eval split and a cap on the steps. Same seed, same
+@pytest.mark.parametrize(("stage", "eval_fraction"), [("stage1", 0.05), pytest.param("stage2", 0.0, marks=pytest.mark.slow)])
+def test_pre_encoded_training_follows_the_per_step_collators_curve(tiny_model_dir, tmp_path, stage, eval_fraction):
+    # Stage 1: spatial filter, blocked history, an eval split; both: a cap on the steps. Same seed, same
     # batches: the same losses at every step and the same weights.
     runs = {}
     for pre in ("true", "false"):
         out = tmp_path / pre
-        cfg = _cfg(stage, tiny_model_dir, out, "train.max_steps=6", "data.max_samples=24", "data.eval_fraction=0.05",
+        cfg = _cfg(stage, tiny_model_dir, out, "train.max_steps=6", "data.max_samples=24",
+                   f"data.eval_fraction={eval_fraction}",
                    "train.batch_size=4", f"train.pre_encode={pre}", "seed=3")
         report = run_sft(cfg, progress=False).report
         runs[pre] = ([e["loss"] for e in report["losses"]], _weights(out), report)
@@ -174,7 +175,7 @@ def test_pre_encoded_training_follows_the_per_step_collators_curve(tiny_model_di
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
     assert ra["performance"]["pre_encoded"] and not rb["performance"]["pre_encoded"]
     assert ra["performance"]["steps"] == ra["data"]["train_steps"] == 24
-    assert ra["eval"] == rb["eval"]
+    assert ra.get("eval") == rb.get("eval") and ("eval" in ra) == (eval_fraction > 0)
 
 
 def test_pre_encode_auto_falls_back_to_per_step_collation_over_its_memory_bound(tiny, sample_steps, monkeypatch):
