@@ -15,7 +15,7 @@ from pathlib import Path
 SRC = Path(__file__).resolve().parents[1] / "src"
 
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("errors", "atomic", "locks", "plugins", "progress"),  # standard library (and tqdm) only
+    ("errors", "atomic", "lazy", "locks", "plugins", "progress"),  # standard library (and tqdm) only
     ("actions", "losses", "sim"),
     ("config", "data", "envs"),
     ("modeling", "eval"),

@@ -7,11 +7,11 @@ access, so ``from svll import BiasDPOLoss`` works as usual and imports torch onl
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from svll.actions import Action, parse_action, parse_action_lenient
 from svll.errors import ActionParseError, ConfigError, DataError, ModelLoadError, SvllError
+from svll.lazy import lazy_exports
 
 if TYPE_CHECKING:
     from svll.losses import BiasDPOLoss, BiasDPOOutput, bias_dpo_loss
@@ -36,13 +36,4 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'svll' has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY, globals(), __all__)

@@ -12,8 +12,7 @@ schemas (which read :mod:`svll.losses`' defaults, and so torch).
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from svll.lazy import lazy_exports
 
 _LAZY: dict[str, str] = {
     "BiasDPOSection": "svll.config.stages",
@@ -100,9 +99,4 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'svll.config' has no attribute {name!r}")
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY, globals(), __all__)

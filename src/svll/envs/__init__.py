@@ -8,10 +8,10 @@ controller starts.
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from svll.envs.base import Env, EnvTask, Observation, Oracle, StepInfo
+from svll.lazy import lazy_exports
 
 if TYPE_CHECKING:
     from svll.envs.sim import SimEnv, read_sim_tasks, sim_task
@@ -33,13 +33,4 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'svll.envs' has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY, globals(), __all__)

@@ -14,8 +14,9 @@ Names are loaded lazily, so ``svll.eval.violations`` and ``svll.eval.metrics`` i
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from svll.lazy import lazy_exports
 
 if TYPE_CHECKING:
     from svll.eval.evaluate import evaluate
@@ -34,13 +35,4 @@ _LAZY = {
 __all__ = ["ActionPredictions", "classify_violation", "evaluate", "predict_actions", "run_episodes"]
 
 
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'svll.eval' has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY, globals(), __all__)
