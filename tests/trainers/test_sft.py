@@ -72,10 +72,12 @@ def test_stage1_output_reloads_and_records_its_config(stage1_run):
     assert "eval" in stage1_run[1].report
 
 
-def test_stage2_starts_from_stage1(stage1_run, tmp_path):
+def test_stage2_starts_from_stage1(stage1_run, tmp_path, capsys):
     s1, _ = stage1_run
     out = tmp_path / "stage2"
-    result = run_sft(_cfg("stage2", s1, out, "train.max_steps=3"), progress=False)
+    result = run_sft(_cfg("stage2", s1, out, "train.max_steps=3", "train.logging_steps=1"), progress=False)
+    # transformers' PrinterCallback (raw log dicts on stdout whenever its bar is off) is removed.
+    assert "{'loss'" not in capsys.readouterr().out
     assert load_saved_config(out)["model"]["name_or_path"] == str(s1)
     assert result.report["data"]["filter"] == "temporal" and result.report["data"]["dropped"] == 0
     s1w, s2w = _weights(s1), _weights(out)

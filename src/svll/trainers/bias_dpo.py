@@ -53,6 +53,7 @@ from svll.modeling.lora import build_lora_config
 from svll.trainers.args import to_training_arguments
 from svll.trainers.common import (
     StopOnNonFiniteLoss,
+    drop_log_printer,
     images_kwargs,
     loss_log,
     progress_callbacks,
@@ -408,6 +409,7 @@ def build_stage3(cfg: Stage3Config, *, progress: bool = True, loaded: tuple[Any,
         image_cache=image_cache,
         cache_ref_logps=t.cache_ref_logps,
     )
+    drop_log_printer(trainer)
     if cfg.lora.init_adapter:
         # After the trainer built the reference table (adapter off: the Stage-2 model), so a preference round
         # trains the previous round's adapter against the same frozen reference.

@@ -10,6 +10,7 @@ from typing import Any
 
 import datasets
 from transformers import TrainerCallback
+from transformers.trainer_callback import PrinterCallback
 from transformers.trainer_utils import get_last_checkpoint
 
 from svll.atomic import atomic_write_json
@@ -38,6 +39,13 @@ class StopOnNonFiniteLoss(TrainerCallback):
                 f"non-finite loss {loss} at step {state.global_step}{' (' + terms + ')' if terms else ''}; {kept} "
                 "(lower train.learning_rate or check the data; resume with --resume)"
             )
+
+
+def drop_log_printer(trainer: Any) -> None:
+    """Remove transformers' ``PrinterCallback``, which the Trainer adds whenever its tqdm bar is off and which
+    prints every log as a raw dict (a third of a demo's output). svll reports progress with
+    :class:`LogProgress` (its lines carry the loss) and keeps every logged value in ``train_report.json``."""
+    trainer.remove_callback(PrinterCallback)
 
 
 class LogProgress(TrainerCallback):

@@ -43,6 +43,7 @@ from svll.trainers.args import to_training_arguments
 from svll.trainers.common import (
     ResumeFullWeightsMixin,
     StopOnNonFiniteLoss,
+    drop_log_printer,
     images_kwargs,
     loss_log,
     progress_callbacks,
@@ -262,6 +263,7 @@ def run_sft(cfg: SFTStageConfig, *, progress: bool = True) -> SFTResult:
         data_collator=SFTCollator(encoder, targets_only=True),
         callbacks=[StopOnNonFiniteLoss(), *progress_cbs],
     )
+    drop_log_printer(trainer)
     result = trainer.train(resume_from_checkpoint=True if cfg.train.resume else None)
 
     # Save: the model, its processor and the resolved config, side by side.
