@@ -138,3 +138,23 @@ def test_two_pipelines_on_one_run_directory(tmp_path: Path) -> None:
     assert (run / "report.md").is_file() and not (run / LOCK_FILENAME).exists()
     done = sorted(p.name for p in (run / "steps").glob("*.done.json"))
     assert len(done) == 18 and all(json.loads((run / "steps" / n).read_text())["run_id"] for n in done)
+
+
+def test_under_a_distributed_launch_rank_0_alone_locks_a_stages_output_dir(tmp_path: Path,
+                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    from svll.config.stages import Stage1Config
+    from svll.trainers.stages import _output_lock
+
+    cfg = Stage1Config(output_dir=str(tmp_path / "out"), model={"name_or_path": "m"}, data={"train_file": "t.json"})
+    proc = _holder(tmp_path / "out")  # rank 0 of the launch, holding output_dir
+    try:
+        monkeypatch.setenv("WORLD_SIZE", "2")
+        monkeypatch.setenv("RANK", "1")
+        with _output_lock(cfg) as held:  # rank 1 runs without taking it again
+            assert held is None
+        monkeypatch.setenv("RANK", "0")
+        with pytest.raises(DirectoryLocked), _output_lock(cfg):  # another launch's rank 0 is refused
+            pass
+    finally:
+        proc.kill()
+        proc.wait()

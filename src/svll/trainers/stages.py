@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -37,12 +38,22 @@ STAGE_RUNNERS: dict[str, Callable[[Any, bool], Any]] = {"stage1": _sft, "stage2"
 The trainers are imported when a stage runs, so importing this table does not import torch."""
 
 
+def _output_lock(cfg: StageConfig) -> contextlib.AbstractContextManager[Any]:
+    """The lock on ``cfg.output_dir``: taken by this process, or, under a distributed launch (torchrun,
+    accelerate: ``WORLD_SIZE`` > 1), by the global rank 0 alone for every rank of the launch (a rank > 0
+    taking it too would find rank 0 holding it and refuse)."""
+    if int(os.environ.get("WORLD_SIZE", "1") or 1) > 1 and int(os.environ.get("RANK", "0") or 0) != 0:
+        return contextlib.nullcontext()
+    return lock_directory(cfg.output_dir, what="output_dir")
+
+
 def run_stage(cfg: StageConfig, *, progress: bool = True) -> Any:
     """Run the stage ``cfg.stage`` with its trainer; returns :class:`~svll.trainers.sft.SFTResult` or
     :class:`~svll.trainers.bias_dpo.Stage3Result`.
 
     ``cfg.output_dir`` is locked while it runs (:func:`svll.locks.lock_directory`; a pipeline's lock on
-    its run directory covers its stages). A resumed run first sets aside a checkpoint that a kill
+    its run directory covers its stages; under a distributed launch the global rank 0 holds it for the
+    launch). A resumed run first sets aside a checkpoint that a kill
     left incomplete (:func:`drop_incomplete_checkpoints`).
 
     Raises:
@@ -50,7 +61,7 @@ def run_stage(cfg: StageConfig, *, progress: bool = True) -> Any:
         OutputError: a save failed for want of room (a full disk): the message names the file and the
             last whole checkpoint, which stays (a half-saved one is removed).
     """
-    with lock_directory(cfg.output_dir, what="output_dir"):
+    with _output_lock(cfg):
         if cfg.train.resume and drop_incomplete_checkpoints(cfg.output_dir) and not any(
                 p.is_dir() for p in Path(cfg.output_dir).glob("checkpoint-*")):
             log.warning("%s: no whole checkpoint left: training from the start", cfg.output_dir)
