@@ -25,7 +25,7 @@ from typing import IO, Any
 from svll.errors import OutputError
 
 __all__ = ["atomic_open", "atomic_write_bytes", "atomic_write_json", "atomic_write_text", "check_writable",
-           "remove_temporary_files", "write_failed", "write_with_fallback"]
+           "probe_folder", "remove_temporary_files", "write_failed", "write_with_fallback"]
 
 DISK_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO, errno.EROFS})
 """Errors of a write itself (full disk, quota, read-only filesystem): the block of :func:`atomic_open`
@@ -74,12 +74,17 @@ def check_writable(path: str | os.PathLike[str], *, what: str = "output", direct
     except OSError as exc:
         raise OutputError(f"{what} {target}: cannot create {folder}: {_reason(exc)}") from None
     try:
-        fd, tmp = tempfile.mkstemp(prefix=".svll-write-test.", suffix=".tmp", dir=folder)
-        os.close(fd)
-        os.unlink(tmp)
+        probe_folder(folder)
     except OSError as exc:
         raise OutputError(f"{what} {target}: cannot write in {folder}: {_reason(exc)}") from None
     return target
+
+
+def probe_folder(folder: str | os.PathLike[str]) -> None:
+    """Create and remove a temporary file in the existing ``folder``; raises the ``OSError`` if that fails."""
+    fd, tmp = tempfile.mkstemp(prefix=".svll-write-test.", suffix=".tmp", dir=folder)
+    os.close(fd)
+    os.unlink(tmp)
 
 
 def write_with_fallback(path: str | os.PathLike[str], write: Callable[[Path], Any], *, what: str = "results") -> Path:

@@ -5,9 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import os
 import sys
-import tempfile
 import typing
 from collections.abc import Callable
 from pathlib import Path
@@ -15,7 +13,7 @@ from typing import Any, TypeVar
 
 from pydantic import BaseModel
 
-from svll.atomic import DISK_ERRNOS, write_failed
+from svll.atomic import DISK_ERRNOS, probe_folder, write_failed
 from svll.config.overrides import validate
 from svll.errors import SvllError
 
@@ -170,9 +168,7 @@ def _writable_ancestor(path: Path, text: str) -> None:
     if not ancestor.is_dir():
         raise argparse.ArgumentTypeError(f"cannot write {text!r}: {str(ancestor)!r} is a file, not a folder")
     try:
-        fd, probe = tempfile.mkstemp(dir=ancestor, prefix=".svll-write-check-")
-        os.close(fd)
-        os.unlink(probe)
+        probe_folder(ancestor)
     except OSError as exc:
         raise argparse.ArgumentTypeError(f"cannot write {text!r}: {exc.strerror or exc} in {str(ancestor)!r}") from None
 
