@@ -175,6 +175,24 @@ def test_resume_from_checkpoint_matches_an_uninterrupted_run(trained, tiny_model
         assert torch.allclose(a[k], b[k], atol=1e-6), k
 
 
+def test_resume_from_the_last_steps_checkpoint_trains_no_step_more(tiny_model_dir, tmp_path):
+    """Killed between the checkpoint of the last step and the final save, mid-epoch (3 steps of an epoch of
+    4): the resume restores that checkpoint, where transformers alone runs a fourth step (ResumeAtEndMixin)."""
+    short = ("train.batch_size=2", "train.max_steps=3", "train.save_steps=3")
+    straight = run_stage3(_cfg(tiny_model_dir, tmp_path / "straight", *short), progress=False)
+    out = tmp_path / "at_end"
+    out.mkdir()
+    shutil.copytree(tmp_path / "straight" / "checkpoint-3", out / "checkpoint-3")
+    result = run_stage3(_cfg(tiny_model_dir, out, *short, "train.resume=true"), progress=False)
+    assert straight.report["train"]["global_step"] == result.report["train"]["global_step"] == 3
+    assert [e["step"] for e in result.report["losses"]] == [1, 2, 3]
+    a = load_file(str(tmp_path / "straight" / "adapter_model.safetensors"))
+    b = load_file(str(out / "adapter_model.safetensors"))
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
 def test_history_comes_from_the_stage2_checkpoint(tiny_model_dir, tmp_path):
     model_dir = tmp_path / "stage2"
     shutil.copytree(tiny_model_dir, model_dir)

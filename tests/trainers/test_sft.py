@@ -1,3 +1,4 @@
+import shutil
 from pathlib import Path
 
 import pytest
@@ -197,3 +198,21 @@ def test_pre_encode_auto_falls_back_to_per_step_collation_over_its_memory_bound(
     assert not sft.training_dataset(enc, sample_steps[:8], "auto", draws=7, progress=False)[1]["pre_encoded"]
     assert sft.training_dataset(enc, sample_steps[:8], "auto", draws=8, progress=False)[1]["pre_encoded"]
     assert sft.training_dataset(enc, sample_steps[:8], True, draws=1, progress=False)[1]["pre_encoded"]
+
+
+def test_resume_from_the_last_steps_checkpoint_trains_no_step_more(tiny_model_dir, tmp_path):
+    """Killed between the checkpoint of the last step and the final save, mid-epoch (3 steps of an epoch of
+    4): the resume restores that checkpoint, where transformers alone runs a fourth step (ResumeAtEndMixin;
+    the chaos test's 21 of 20)."""
+    short = ("train.batch_size=2", "train.max_steps=3", "train.save_steps=3", "data.eval_fraction=0")
+    straight = run_sft(_cfg("stage2", tiny_model_dir, tmp_path / "straight", *short), progress=False)
+    out = tmp_path / "at_end"
+    out.mkdir()
+    shutil.copytree(tmp_path / "straight" / "checkpoint-3", out / "checkpoint-3")
+    result = run_sft(_cfg("stage2", tiny_model_dir, out, *short, "train.resume=true"), progress=False)
+    assert straight.report["train"]["global_step"] == result.report["train"]["global_step"] == 3
+    assert [e["step"] for e in result.report["losses"]] == [1, 2, 3]
+    a, b = _weights(tmp_path / "straight"), _weights(out)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k

@@ -52,6 +52,7 @@ from svll.modeling.logprobs import (
 from svll.modeling.lora import build_lora_config
 from svll.trainers.args import to_training_arguments
 from svll.trainers.common import (
+    ResumeAtEndMixin,
     StopOnNonFiniteLoss,
     drop_log_printer,
     images_kwargs,
@@ -74,7 +75,7 @@ _NON_MODEL_KEYS = {"completion_mask", "ref_chosen_logps", "ref_rejected_logps"}
 _IMAGE_KEYS = ("image_keys", "image_has_pixels")
 
 
-class BiasDPOTrainer(DPOTrainer):
+class BiasDPOTrainer(ResumeAtEndMixin, DPOTrainer):
     """trl's ``DPOTrainer`` with the Bias-DPO objective (DESIGN §5) and svll's shared-cost scoring.
 
     Batches come in either layout: trl's ``[chosen rows; rejected rows]``

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 from pathlib import Path
@@ -10,8 +11,8 @@ from typing import Any
 
 import datasets
 from transformers import TrainerCallback
-from transformers.trainer_callback import PrinterCallback
-from transformers.trainer_utils import get_last_checkpoint
+from transformers.trainer_callback import PrinterCallback, TrainerState
+from transformers.trainer_utils import TrainOutput, get_last_checkpoint
 
 from svll.atomic import atomic_write_json
 from svll.config import ModelSection
@@ -19,6 +20,9 @@ from svll.errors import SvllError
 from svll.progress import LineProgress, is_terminal
 
 REPORT_FILENAME = "train_report.json"
+TRAINER_STATE = "trainer_state.json"
+
+log = logging.getLogger("svll.train")
 
 
 class NonFiniteLossError(SvllError):
@@ -111,6 +115,43 @@ class ResumeFullWeightsMixin:
         loaded = type(target).from_pretrained(str(ckpt), dtype=dtype)
         target.load_state_dict(loaded.state_dict(), strict=True)
         del loaded
+
+
+class ResumeAtEndMixin:
+    """A ``Trainer`` mixin for a resume from the checkpoint of the very last step: it restores that
+    checkpoint and trains nothing.
+
+    transformers 5.27 checks ``max_steps`` only after an optimizer step, so a run resumed from a checkpoint at
+    ``global_step == max_steps`` (killed between the last checkpoint and its final save) trains one step
+    more than it was told (21 of 20; the chaos test saw it). Here such a resume loads the checkpoint's weights
+    and trainer state and returns, so the run ends where an uninterrupted one ends. Under DeepSpeed or FSDP
+    (whose checkpoints load only into the wrapped model) the resume keeps transformers' own path.
+    """
+
+    def train(self, resume_from_checkpoint: str | bool | None = None, **kwargs: Any) -> Any:
+        args = self.args  # type: ignore[attr-defined]
+        ckpt: str | None = None
+        if resume_from_checkpoint is True:
+            ckpt = get_last_checkpoint(args.output_dir) if Path(args.output_dir).is_dir() else None
+        elif isinstance(resume_from_checkpoint, str):
+            ckpt = resume_from_checkpoint
+        wrapped = getattr(self, "is_deepspeed_enabled", False) or getattr(self, "is_fsdp_enabled", False)
+        state_file = Path(ckpt) / TRAINER_STATE if ckpt else None
+        if state_file is not None and state_file.is_file() and args.max_steps > 0 and not wrapped:
+            state = TrainerState.load_from_json(str(state_file))
+            if state.global_step >= args.max_steps:
+                return self._restore_finished(str(ckpt), state)
+        return super().train(resume_from_checkpoint=resume_from_checkpoint, **kwargs)  # type: ignore[misc]
+
+    def _restore_finished(self, ckpt: str, state: TrainerState) -> TrainOutput:
+        """Load ``ckpt`` (weights and state) as the trained model. The training loss is the mean of the
+        losses the checkpoint logged (no step runs here to measure one)."""
+        self._load_from_checkpoint(ckpt)  # type: ignore[attr-defined]
+        self.state = state
+        losses = [float(e["loss"]) for e in state.log_history if "loss" in e and "train_loss" not in e]
+        loss = sum(losses) / len(losses) if losses else 0.0
+        log.info("%s is the last step (max_steps %d): restored it, nothing left to train", ckpt, state.global_step)
+        return TrainOutput(state.global_step, loss, {"train_loss": loss})
 
 
 def records_dataset(records: list[dict[str, Any]], images: list[list[str]]) -> datasets.Dataset:

@@ -41,6 +41,7 @@ from svll.modeling.encoded import encode_steps, estimated_bytes
 from svll.modeling.freeze import vision_tower
 from svll.trainers.args import to_training_arguments
 from svll.trainers.common import (
+    ResumeAtEndMixin,
     ResumeFullWeightsMixin,
     StopOnNonFiniteLoss,
     drop_log_printer,
@@ -52,9 +53,9 @@ from svll.trainers.common import (
 )
 
 
-class SFTTrainer(ResumeFullWeightsMixin, Trainer):
+class SFTTrainer(ResumeAtEndMixin, ResumeFullWeightsMixin, Trainer):
     """``transformers.Trainer`` with a token mean over the global batch, and a resume that restores the
-    full weights (see the mixin).
+    full weights and trains no step past ``max_steps`` (see the mixins).
 
     Qwen2.5-VL declares ``accepts_loss_kwargs = False``, so the stock Trainer takes each micro-batch's own
     token mean: under gradient accumulation or several ranks, micro-batches with fewer target tokens weigh
