@@ -10,11 +10,14 @@ resolves to (xs tiny model, batch 8, 112 px frames, history full, short system t
 learning-rate schedule, one torch thread), from the same saved base model and the same simulator
 episodes (train split, seeds 0..N-1, generated here), with the same seed:
 
-- old: ``train.pre_encode=false`` and one data-loader worker (``dataloader_workers: 1``): every
-  batch's steps tokenised and their images decoded and processed as the batch is drawn — what the
-  demo did before.
-- new: the demo's settings now (``train.pre_encode`` on, no data-loader worker): the training steps
-  encoded once before the first step, a batch only gathered and padded.
+- old: ``train.pre_encode=false``, one data-loader worker (``dataloader_workers: 1``) and transformers'
+  own vision forwards (``model.fast_path=false``): every batch's steps tokenised and their images decoded
+  and processed as the batch is drawn — what the demo did before issue 21.
+- encoded: the training steps encoded once before the first step (``train.pre_encode`` on, no worker;
+  their mrope positions computed then too), transformers' own vision forwards.
+- new: the demo's settings now: encoded, and svll's faster vision forwards (``model.fast_path``, on by
+  default: the patch embedding as one matrix product, the vision attention one batched call;
+  :mod:`svll.modeling.fastpath`).
 
 ``--parallel 2`` runs two new-way stages at once, one process each (Stage 2 beside Direct Stage 2, as
 the pipeline's ``jobs:`` schedules them), and sums their steps per second; the old way still runs one
@@ -23,8 +26,9 @@ training loop, saving), so the new way pays for its encoding here. Keep ``steps 
 (epochs) near the demo's (3,500 x 8 over ~6,800 steps: ~4) for a fair share of encoding; the default
 is 400 steps over ~680 (100 episodes). The two ways alternate over ``--rounds`` (swapping who goes
 first), so a busy spell of a shared machine falls on both; each way's median is used. Their loss
-curves must be identical (same batches): the script fails if not. The last line is
-``ratio_steps_per_second=X`` (new / old).
+curves must agree (same batches): old and encoded bit for bit, new to a relative 1e-3 (the fast path's
+rounding); the script fails if not. The last lines are ``ratio_encoded=X`` (encoded / old, steps per
+second) and ``ratio_steps_per_second=X`` (new / old).
 """
 
 from __future__ import annotations
@@ -43,9 +47,13 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 
 WAYS: dict[str, list[str]] = {
-    "old": ["train.pre_encode=false", "train.dataloader_workers=1"],
-    "new": ["train.pre_encode=true", "train.dataloader_workers=0"],
+    "old": ["train.pre_encode=false", "train.dataloader_workers=1", "model.fast_path=false"],
+    "encoded": ["train.pre_encode=true", "train.dataloader_workers=0", "model.fast_path=false"],
+    "new": ["train.pre_encode=true", "train.dataloader_workers=0", "model.fast_path=true"],
 }
+FAST_PATH_LOSS_RTOL = 1e-3
+"""The fast path's rounding differs from the stock forwards': its loss curve must agree to this relative
+difference; old and encoded (the same forwards) must agree bit for bit."""
 
 
 def stage2_config(base: Path, train_file: Path, out: Path, a: argparse.Namespace, way: str) -> Any:
@@ -143,10 +151,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"# demo Stage 2: tiny {demo.model.size}, {a.episodes} episodes ({data.n_steps} steps), {a.steps} steps "
               f"x batch 8, {demo.data.image_size} px, {torch.get_num_threads()} torch thread(s), {a.rounds} round(s), "
               f"{os.cpu_count()} CPUs", flush=True)
-        runs: dict[str, list[dict[str, Any]]] = {"old": [], "new": []}
+        runs: dict[str, list[dict[str, Any]]] = {w: [] for w in WAYS}
         for r in range(a.rounds):
-            for way in (("old", "new") if r % 2 == 0 else ("new", "old")):
-                run = run_parallel if way == "new" and a.parallel > 1 else run_way
+            for way in (tuple(WAYS) if r % 2 == 0 else tuple(reversed(WAYS))):
+                run = run_parallel if way != "old" and a.parallel > 1 else run_way
                 res = run(base, work / "data" / "train.json", work, a, way, r)
                 runs[way].append(res)
                 perf = res["performance"]
@@ -157,12 +165,18 @@ def main(argv: list[str] | None = None) -> int:
         shutil.rmtree(work, ignore_errors=True)
     med = {w: statistics.median(x["s"] for x in rs) for w, rs in runs.items()}
     sps = {w: statistics.median(x["steps"] / x["s"] for x in rs) for w, rs in runs.items()}
-    same = all(x["losses"] == runs["old"][0]["losses"] for rs in runs.values() for x in rs)
+    ref = runs["old"][0]["losses"]
+    exact = all(x["losses"] == ref for w in ("old", "encoded") for x in runs[w])
+    drift = max((abs(u - v) / max(abs(v), 1e-12) for x in runs["new"] for u, v in zip(x["losses"], ref)), default=0.0)
+    close = all(len(x["losses"]) == len(ref) for x in runs["new"]) and drift <= FAST_PATH_LOSS_RTOL
+    same = exact and close
     together = f" ({a.parallel} runs at once, steps/s summed)" if a.parallel > 1 else ""
-    print(f"# median: old {med['old']:.1f} s ({sps['old']:.2f} steps/s), new {med['new']:.1f} s "
-          f"({sps['new']:.2f} steps/s){together}; loss curves identical: {same}")
+    print("# median: " + ", ".join(f"{w} {med[w]:.1f} s ({sps[w]:.2f} steps/s)" for w in WAYS) + together)
+    print(f"# loss curves: old = encoded bit for bit: {exact}; new within {FAST_PATH_LOSS_RTOL:g} of old: {close} "
+          f"(largest relative difference {drift:.2e}); loss curves agree: {same}")
     if a.json:
         Path(a.json).write_text(json.dumps({"runs": runs, "median_s": med, "args": vars(a)}, indent=2) + "\n")
+    print(f"ratio_encoded={sps['encoded'] / sps['old']:.3f}")
     print(f"ratio_steps_per_second={sps['new'] / sps['old']:.3f}")
     return 0 if same else 1
 

@@ -144,7 +144,8 @@ def test_train_throughput_runs_both_ways_and_prints_the_ratio():
     out = subprocess.run([sys.executable, str(REPO / "benchmarks" / "train_throughput.py"), "--quick"],
                          capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
-    assert "loss curves identical: True" in out.stdout, out.stdout[-2000:]
+    assert "loss curves agree: True" in out.stdout, out.stdout[-2000:]
     ratio = [line for line in out.stdout.splitlines() if line.startswith("ratio_steps_per_second=")]
     assert len(ratio) == 1 and float(ratio[0].split("=")[1]) > 0
-    assert "round 0 old: 12 steps" in out.stdout and "round 0 new: 12 steps" in out.stdout
+    assert all(f"round 0 {w}: 12 steps" in out.stdout for w in ("old", "encoded", "new"))
+    assert any(line.startswith("ratio_encoded=") for line in out.stdout.splitlines())

@@ -117,3 +117,30 @@ def test_a_bad_step_is_named_while_encoding(tiny, sample_steps, tmp_path):
     too_long = StepEncoder(processor, history="full", max_length=40)
     with pytest.raises(DataError, match="more than max_length=40"):
         encode_steps(too_long, sample_steps[:2], progress=False)
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_positions_at_encoding_time_are_the_models_own(tiny, sample_steps, side):
+    """Each step's mrope positions, computed once while encoding, padded into a batch, equal what the model's
+    get_rope_index gives that batch, and the model gives the same logits with them as without."""
+    from svll.modeling.collate import pad_batch
+    from svll.modeling.logprobs import find_vl_model
+
+    model, processor = tiny
+    vl = find_vl_model(model)
+    enc = StepEncoder(processor, history="full", max_length=1024)
+    steps = sample_steps[:12]
+    encoded = encode_steps(enc, steps, progress=False, positions=vl.get_rope_index)
+    items = [encoded[i] for i in range(len(steps))]
+    assert all(e.position_ids is not None and e.position_ids.shape == (3, e.input_ids.numel()) for e in items)
+    batch = pad_batch(items, pad_token_id=processor.tokenizer.pad_token_id, padding_side=side)
+    own, _ = vl.get_rope_index(batch["input_ids"], mm_token_type_ids=batch["mm_token_type_ids"],
+                               image_grid_thw=batch["image_grid_thw"], attention_mask=batch["attention_mask"])
+    assert torch.equal(batch["position_ids"], own)
+    batch.pop("labels")
+    with torch.no_grad():
+        given = model(**batch, use_cache=False).logits
+        batch.pop("position_ids")
+        computed = model(**batch, use_cache=False).logits
+    assert torch.equal(given, computed)
+    assert "position_ids" not in SFTCollator(enc)([encode_steps(enc, steps[:2], progress=False)[0]])  # none given

@@ -18,7 +18,8 @@ from svll.modeling.collate import StepEncoder, pad_batch
 
 def test_reload_gives_identical_logits(tiny_model_dir, sample_steps):
     model, processor = build_tiny_model("xs", seed=0)
-    reloaded, reprocessor = load_model_and_processor(str(tiny_model_dir))
+    # Bit for bit: the stock forwards on both sides (the fast path's rounding differs, tests/modeling/test_fastpath.py).
+    reloaded, reprocessor = load_model_and_processor(str(tiny_model_dir), fast_path=False)
     assert isinstance(reprocessor, SvllQwen2_5_VLImageProcessor)
     enc = StepEncoder(processor, history="full")
     batch = pad_batch([enc.encode(s) for s in sample_steps[:3]], pad_token_id=processor.tokenizer.pad_token_id)

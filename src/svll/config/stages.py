@@ -33,6 +33,10 @@ class ModelSection(Section):
     )
     min_pixels: int | None = Field(None, ge=1, description="Smallest image area fed to the processor (null: its own).")
     max_pixels: int | None = Field(None, ge=1, description="Largest image area fed to the processor (null: its own).")
+    fast_path: bool = Field(
+        True, description="svll's faster forwards for the vision patch embedding and the vision attention "
+        "(the same arithmetic; svll.modeling.fastpath); false: transformers' own."
+    )
 
 
 class FreezeSection(Section):

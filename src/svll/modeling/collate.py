@@ -65,6 +65,7 @@ class EncodedStep:
     pixel_values: torch.Tensor  # (P, C*T*ps*ps)
     image_grid_thw: torch.Tensor  # (N, 3)
     prompt_length: int
+    position_ids: torch.Tensor | None = None  # (3, L) mrope positions, when computed at encoding time
 
 
 @dataclass
@@ -284,7 +285,10 @@ def pad_batch(
 
     Returns:
         ``input_ids``, ``attention_mask``, ``mm_token_type_ids`` (and ``labels``): ``(B, L_max)``;
-        ``pixel_values``: ``(sum P, D)``; ``image_grid_thw``: ``(sum N, 3)``.
+        ``pixel_values``: ``(sum P, D)``; ``image_grid_thw``: ``(sum N, 3)``; and, when every step carries
+        its mrope positions (:func:`svll.modeling.encoded.encode_steps` with ``positions``),
+        ``position_ids``: ``(3, B, L_max)``, 0 at padding, as the model's ``get_rope_index`` gives them for
+        this batch (so the model does not compute them again).
     """
     longest = max(e.input_ids.numel() for e in encoded)
     batch: dict[str, list[torch.Tensor]] = {"input_ids": [], "attention_mask": [], "mm_token_type_ids": []}
@@ -304,6 +308,10 @@ def pad_batch(
         if with_labels:
             batch["labels"].append(_pad(e.labels, IGNORE_INDEX))
     out = {k: torch.stack(v) for k, v in batch.items()}
+    if all(e.position_ids is not None for e in encoded):
+        rows = [torch.nn.functional.pad(e.position_ids, (0, longest - e.position_ids.shape[1]) if padding_side == "right"
+                                        else (longest - e.position_ids.shape[1], 0)) for e in encoded]
+        out["position_ids"] = torch.stack(rows, dim=1)
     out["pixel_values"] = torch.cat([e.pixel_values for e in encoded])
     out["image_grid_thw"] = torch.cat([e.image_grid_thw for e in encoded])
     return out

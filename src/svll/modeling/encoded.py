@@ -18,7 +18,7 @@ floats) is kept as float32. :attr:`EncodedSteps.nbytes` reports the total.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,7 +30,7 @@ from svll.data.records import Step
 from svll.modeling.collate import EncodedStep, StepEncoder, load_images
 from svll.progress import progress_bar
 
-__all__ = ["CompactPixels", "EncodedSteps", "compact_pixels", "encode_steps", "estimated_bytes"]
+__all__ = ["CompactPixels", "EncodedSteps", "compact_pixels", "encode_steps", "estimated_bytes", "step_positions"]
 
 
 @dataclass(frozen=True)
@@ -151,21 +151,41 @@ class _Stored:
     pixels: CompactPixels | torch.Tensor
     image_grid_thw: torch.Tensor
     prompt_length: int
+    position_ids: torch.Tensor | None = None
 
     @property
     def nbytes(self) -> int:
-        tokens = sum(t.numel() * t.element_size() for t in (self.input_ids, self.labels, self.mm_token_type_ids))
+        tensors = (self.input_ids, self.labels, self.mm_token_type_ids)
+        tensors += (self.position_ids,) if self.position_ids is not None else ()
+        tokens = sum(t.numel() * t.element_size() for t in tensors)
         pix = self.pixels.nbytes if isinstance(self.pixels, CompactPixels) else (
             self.pixels.numel() * self.pixels.element_size())
         return tokens + pix + self.image_grid_thw.numel() * self.image_grid_thw.element_size()
 
 
-def _store(e: EncodedStep, layout: dict[str, int], images: Sequence[Image.Image] | None = None) -> _Stored:
+PositionFn = Callable[..., tuple[torch.Tensor, torch.Tensor]]
+"""A Qwen2-VL-family model's ``get_rope_index``: ``(input_ids (B, L), mm_token_type_ids=, image_grid_thw=,
+attention_mask=)`` → ``(positions (3, B, L), deltas)``."""
+
+
+def step_positions(positions: PositionFn, e: EncodedStep) -> torch.Tensor:
+    """One step's mrope positions ``(3, L)``: the model's own ``get_rope_index`` on the step alone (a row
+    without padding gets the same positions as in any right- or left-padded batch)."""
+    ids = e.input_ids[None]
+    with torch.no_grad():
+        pos, _ = positions(ids, mm_token_type_ids=e.mm_token_type_ids[None],
+                           image_grid_thw=e.image_grid_thw if e.image_grid_thw.numel() else None,
+                           attention_mask=torch.ones_like(ids))
+    return pos[:, 0].clone()
+
+
+def _store(e: EncodedStep, layout: dict[str, int], images: Sequence[Image.Image] | None = None,
+           positions: PositionFn | None = None) -> _Stored:
     compact = compact_pixels(e.pixel_values, images=images, grids=e.image_grid_thw, **layout)
     # Token tensors are cloned out of the processor's batch tensors, which they would otherwise keep alive.
     return _Stored(e.input_ids.clone(), e.labels.clone(), e.mm_token_type_ids.clone(),
                    compact if compact is not None else e.pixel_values.clone(), e.image_grid_thw.clone(),
-                   e.prompt_length)
+                   e.prompt_length, step_positions(positions, e) if positions is not None else None)
 
 
 class EncodedSteps(Dataset):
@@ -189,7 +209,8 @@ class EncodedSteps(Dataset):
     def __getitem__(self, i: int) -> EncodedStep:
         s = self._items[i]
         pixels = s.pixels.decode() if isinstance(s.pixels, CompactPixels) else s.pixels
-        return EncodedStep(s.input_ids, s.labels, s.mm_token_type_ids, pixels, s.image_grid_thw, s.prompt_length)
+        return EncodedStep(s.input_ids, s.labels, s.mm_token_type_ids, pixels, s.image_grid_thw, s.prompt_length,
+                           s.position_ids)
 
     @property
     def nbytes(self) -> int:
@@ -207,10 +228,11 @@ ENCODE_CHUNK = 64
 """Steps per :meth:`StepEncoder.encode_many` call."""
 
 
-def _encode_chunk(encoder: StepEncoder, steps: Sequence[Step], layout: dict[str, int]) -> list[_Stored]:
+def _encode_chunk(encoder: StepEncoder, steps: Sequence[Step], layout: dict[str, int],
+                  positions: PositionFn | None = None) -> list[_Stored]:
     images = [load_images(s) for s in steps]
     encoded = encoder.encode_many(list(steps), images=images)
-    return [_store(e, layout, imgs) for e, imgs in zip(encoded, images)]
+    return [_store(e, layout, imgs, positions) for e, imgs in zip(encoded, images)]
 
 
 def estimated_bytes(encoder: StepEncoder, steps: Sequence[Step], *, sample: int = 16) -> int:
@@ -221,8 +243,18 @@ def estimated_bytes(encoder: StepEncoder, steps: Sequence[Step], *, sample: int 
     return int(sum(s.nbytes for s in head) / len(head) * len(steps))
 
 
-def encode_steps(encoder: StepEncoder, steps: Sequence[Step], *, progress: bool = True) -> EncodedSteps:
+def encode_steps(encoder: StepEncoder, steps: Sequence[Step], *, progress: bool = True,
+                 positions: PositionFn | None = None) -> EncodedSteps:
     """Encode every step once (:meth:`StepEncoder.encode_many`), with a progress bar / line ``encode``.
+
+    Args:
+        encoder: the step encoder.
+        steps: the steps, in order.
+        progress: show the progress.
+        positions: the model's ``get_rope_index`` (``svll.modeling.logprobs.find_vl_model(model)``): each
+            step's mrope positions are computed here too (:func:`step_positions`), and batches carry them as
+            ``position_ids``, which the model would otherwise compute on every step (~5% of a demo step).
+            ``None``: the model computes them.
 
     Raises:
         DataError: a step without an action, an unreadable image or a step over ``max_length``,
@@ -234,7 +266,7 @@ def encode_steps(encoder: StepEncoder, steps: Sequence[Step], *, progress: bool 
     try:
         for k in range(0, len(steps), ENCODE_CHUNK):
             chunk = steps[k : k + ENCODE_CHUNK]
-            stored.extend(_encode_chunk(encoder, chunk, layout))
+            stored.extend(_encode_chunk(encoder, chunk, layout, positions))
             bar.update(len(chunk))
     finally:
         bar.close()

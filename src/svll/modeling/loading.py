@@ -9,6 +9,7 @@ import torch
 from transformers import AutoModelForImageTextToText, AutoProcessor, AutoTokenizer, PreTrainedModel
 
 from svll.errors import ModelLoadError
+from svll.modeling.fastpath import apply_fast_paths
 from svll.modeling.processor import SvllQwen2_5_VLImageProcessor, register_processor
 
 DTYPES: dict[str, torch.dtype] = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
@@ -68,6 +69,7 @@ def load_model_and_processor(
     dtype: str = "float32",
     trust_remote_code: bool = False,
     attn_implementation: str | None = None,
+    fast_path: bool = True,
 ) -> tuple[PreTrainedModel, Any]:
     """Load an image-text-to-text model and its processor from a directory or a hub id.
 
@@ -77,6 +79,8 @@ def load_model_and_processor(
         dtype: ``"float32"``, ``"bfloat16"`` or ``"float16"``.
         trust_remote_code: off by default; never runs code from the checkpoint unless set.
         attn_implementation: e.g. ``"sdpa"``, ``"eager"``, ``"flash_attention_2"``; ``None``: transformers' choice.
+        fast_path: swap in svll's faster vision forwards (:func:`svll.modeling.fastpath.apply_fast_paths`, the
+            same arithmetic; ``model.fast_path`` in a stage config).
 
     Returns:
         ``(model, processor)``.
@@ -90,4 +94,6 @@ def load_model_and_processor(
         model = AutoModelForImageTextToText.from_pretrained(name_or_path, **kwargs)
     except (OSError, ValueError) as exc:
         raise ModelLoadError(f"could not load a model from {name_or_path!r}: {exc}") from exc
+    if fast_path:
+        apply_fast_paths(model)
     return model, processor

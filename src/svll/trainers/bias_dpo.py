@@ -368,6 +368,7 @@ def build_stage3(cfg: Stage3Config, *, progress: bool = True, loaded: tuple[Any,
         dtype=cfg.model.dtype,
         trust_remote_code=cfg.model.trust_remote_code,
         attn_implementation=cfg.model.attn_implementation,
+        fast_path=cfg.model.fast_path,
     )
     freeze_vision_encoder(model, train_merger=False)
     if cfg.lora.init_adapter:

@@ -37,8 +37,9 @@ from svll.eval.offline import predict_actions
 from svll.losses import sft_token_loss
 from svll.modeling import apply_freeze, load_model_and_processor
 from svll.modeling.collate import SFTCollator, StepEncoder
-from svll.modeling.encoded import encode_steps, estimated_bytes
+from svll.modeling.encoded import PositionFn, encode_steps, estimated_bytes
 from svll.modeling.freeze import vision_tower
+from svll.modeling.logprobs import find_vl_model
 from svll.trainers.args import to_training_arguments
 from svll.trainers.common import (
     ResumeAtEndMixin,
@@ -74,6 +75,11 @@ class SFTTrainer(ResumeAtEndMixin, ResumeFullWeightsMixin, Trainer):
         kwargs.setdefault("compute_loss_func", _sft_loss)
         self.tower_learning_rates = (vision_learning_rate, merger_learning_rate)
         super().__init__(*args, **kwargs)
+
+    def compute_loss(self, model: Any, inputs: dict[str, Any], *args: Any, **kwargs: Any) -> Any:
+        """The stock loss, with ``use_cache=False``: Qwen2.5-VL builds a KV cache on every forward while its
+        config's ``use_cache`` is on (the default), which training never reads."""
+        return super().compute_loss(model, {**inputs, "use_cache": False}, *args, **kwargs)
 
     def create_optimizer(self, model: Any = None) -> Any:
         """The stock optimizer, with the vision encoder and merger in groups of their own learning rate
@@ -159,7 +165,8 @@ PRE_ENCODE_AUTO_MAX_BYTES = 4 << 30
 
 
 def training_dataset(
-    encoder: StepEncoder, steps: list[Step], pre_encode: bool | str, *, draws: int | None = None, progress: bool = True
+    encoder: StepEncoder, steps: list[Step], pre_encode: bool | str, *, draws: int | None = None, progress: bool = True,
+    positions: PositionFn | None = None,
 ) -> tuple[Dataset, dict[str, Any]]:
     """The Trainer's dataset: the steps encoded once (:func:`svll.modeling.encoded.encode_steps`), or rows
     the collator encodes batch by batch. Both give :class:`SFTCollator` the same tensors in the same order.
@@ -173,6 +180,8 @@ def training_dataset(
             :data:`PRE_ENCODE_AUTO_MAX_BYTES`).
         draws: how many steps the run will draw (optimizer steps x global batch); ``None``: unknown.
         progress: show the encoding's progress.
+        positions: the model's ``get_rope_index``: the encoded steps carry their mrope positions too
+            (:func:`svll.modeling.encoded.encode_steps`); unused on the per-step path.
 
     Returns:
         ``(dataset, info)``; ``info`` (for the report's ``performance``) says which path was taken, and for
@@ -190,7 +199,7 @@ def training_dataset(
     if not pre_encode:
         return records_dataset([s.to_dict() for s in steps], [s.images for s in steps]), {"pre_encoded": False}
     start = time.perf_counter()
-    encoded = encode_steps(encoder, steps, progress=progress)
+    encoded = encode_steps(encoder, steps, progress=progress, positions=positions)
     seconds = time.perf_counter() - start
     log.info("encoded %d steps in %.1f s, %.1f MiB in memory (%d with byte-coded pixels)",
              len(encoded), seconds, encoded.nbytes / (1 << 20), encoded.n_compact)
@@ -221,6 +230,7 @@ def run_sft(cfg: SFTStageConfig, *, progress: bool = True) -> SFTResult:
         dtype=cfg.model.dtype,
         trust_remote_code=cfg.model.trust_remote_code,
         attn_implementation=cfg.model.attn_implementation,
+        fast_path=cfg.model.fast_path,
     )
     trainable = apply_freeze(model, vision_encoder=cfg.freeze.vision_encoder, train_merger=cfg.freeze.train_merger)
     log.info("%s: %s", cfg.stage, trainable)
@@ -252,7 +262,8 @@ def run_sft(cfg: SFTStageConfig, *, progress: bool = True) -> SFTResult:
     t = cfg.train
     draws = (t.max_steps * t.batch_size * t.grad_accum * args.world_size if t.max_steps > 0
              else math.ceil(t.epochs * len(train_steps)))
-    train_dataset, encoded_info = training_dataset(encoder, train_steps, t.pre_encode, draws=draws, progress=progress)
+    train_dataset, encoded_info = training_dataset(encoder, train_steps, t.pre_encode, draws=draws, progress=progress,
+                                                   positions=find_vl_model(model).get_rope_index)
     progress_cbs = progress_callbacks(args, progress)
     trainer = SFTTrainer(
         model=model,

@@ -1,0 +1,111 @@
+"""Faster forwards, with the same arithmetic, for two Qwen2.5-VL vision modules that are slow in small batches.
+
+transformers computes them in ways that cost much more than the arithmetic they do:
+
+- **The patch embedding** is a ``Conv3d`` whose kernel equals its stride, so every output is one patch's dot
+  product with each filter: a matrix product ``[N, C·T·P·P] @ [C·T·P·P, D]``. On a CPU the convolution's
+  backward took 5.2 ms a step of the demo's ~50 ms (its forward 1.7 ms); the same product as ``F.linear``
+  takes a fraction of that. The weight keeps its ``Conv3d`` shape (checkpoints are unchanged), seen through
+  a view.
+- **Vision attention** under ``sdpa`` runs one attention call per image (full-attention
+  layers) or per window (windowed layers): ``cu_seqlens`` splits the sequence and a Python loop calls the
+  kernel on each piece. When all pieces are the same length (every frame the same size, as in svll's data),
+  the pieces are one batch: one call on ``[n, heads, L, head_dim]`` gives the same outputs. Pieces of
+  different lengths keep transformers' loop; so do ``eager`` and flash attention (``cu_seqlens`` natively).
+
+:func:`apply_fast_paths` swaps the forwards of a loaded model's modules in place (instance attributes: the
+classes, the weights and ``save_pretrained`` are untouched); :func:`svll.modeling.load_model_and_processor`
+applies it to every model it loads. Outputs equal the stock forwards' to float rounding
+(tests/test_fastpath.py); ``benchmarks/train_throughput.py`` measures the gain.
+"""
+
+from __future__ import annotations
+
+import types
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+FAST_PATH_ATTR = "_svll_fast_path"
+"""Set on a module whose forward was swapped (so applying twice is a no-op)."""
+
+
+def patch_embed_forward(self: Any, hidden_states: torch.Tensor) -> torch.Tensor:
+    """``Qwen2_5_VisionPatchEmbed.forward`` as one matrix product.
+
+    Args:
+        hidden_states: ``[N, C·T·P·P]`` flattened patches (the processor's ``pixel_values``).
+
+    Returns:
+        ``[N, embed_dim]``, as the stock ``Conv3d`` gives (its kernel equals its stride).
+    """
+    weight = self.proj.weight  # [D, C, T, P, P]
+    flat = weight.view(weight.shape[0], -1)
+    return F.linear(hidden_states.to(dtype=weight.dtype).reshape(-1, flat.shape[1]), flat, self.proj.bias)
+
+
+def _equal_pieces(cu_seqlens: torch.Tensor, total: int) -> int | None:
+    """The common length of the pieces ``cu_seqlens`` cuts ``[0, total)`` into, or ``None`` if they differ."""
+    lengths = (cu_seqlens[1:] - cu_seqlens[:-1]).tolist()
+    if not lengths or min(lengths) != max(lengths) or lengths[0] * len(lengths) != total:
+        return None
+    return int(lengths[0])
+
+
+def make_vision_attention_forward(stock: Any) -> Any:
+    """A ``Qwen2_5_VLVisionAttention.forward`` that attends over equal pieces in one batched call.
+
+    Args:
+        stock: the module's own bound forward, used for flash attention and for pieces of unequal length.
+
+    Returns:
+        the forward (to be bound to the module): ``hidden_states [S, dim]``, ``cu_seqlens [n + 1]``,
+        ``position_embeddings (cos, sin) [S, head_dim]`` → ``[S, dim]``.
+    """
+    from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import apply_rotary_pos_emb_vision
+
+    def forward(self: Any, hidden_states: torch.Tensor, cu_seqlens: torch.Tensor,
+                position_embeddings: tuple[torch.Tensor, torch.Tensor] | None = None, max_seqlen: int | None = None,
+                **kwargs: Any) -> torch.Tensor:
+        impl = self.config._attn_implementation
+        seq = hidden_states.shape[0]
+        piece = _equal_pieces(cu_seqlens, seq) if impl == "sdpa" and position_embeddings is not None else None
+        if piece is None:
+            return stock(hidden_states, cu_seqlens, position_embeddings=position_embeddings, max_seqlen=max_seqlen,
+                         **kwargs)
+        n = seq // piece
+        q, k, v = self.qkv(hidden_states).reshape(seq, 3, self.num_heads, -1).permute(1, 0, 2, 3).unbind(0)
+        cos, sin = position_embeddings
+        q, k = apply_rotary_pos_emb_vision(q, k, cos, sin)  # [S, heads, head_dim]
+        q, k, v = (t.reshape(n, piece, self.num_heads, -1).transpose(1, 2) for t in (q, k, v))  # [n, heads, L, d]
+        dropout = self.attention_dropout if self.training else 0.0
+        out = F.scaled_dot_product_attention(q, k, v, dropout_p=dropout, scale=self.scaling)
+        return self.proj(out.transpose(1, 2).reshape(seq, -1))
+
+    return forward
+
+
+def apply_fast_paths(model: nn.Module) -> list[str]:
+    """Swap in the faster forwards (module docstring) on every Qwen2.5-VL patch embedding and vision attention
+    of ``model``; other models are left as they are.
+
+    Returns:
+        the class names of the modules changed, one entry per kind (empty when none).
+    """
+    done: set[str] = set()
+    for module in model.modules():
+        name = type(module).__name__
+        if getattr(module, FAST_PATH_ATTR, False):
+            continue
+        if name == "Qwen2_5_VisionPatchEmbed" and isinstance(getattr(module, "proj", None), nn.Conv3d) \
+                and tuple(module.proj.kernel_size) == tuple(module.proj.stride):
+            module.forward = types.MethodType(patch_embed_forward, module)
+        elif name == "Qwen2_5_VLVisionAttention" and hasattr(module, "qkv") and hasattr(module, "scaling"):
+            module.forward = types.MethodType(make_vision_attention_forward(module.forward), module)
+        else:
+            continue
+        setattr(module, FAST_PATH_ATTR, True)
+        done.add(name)
+    return sorted(done)

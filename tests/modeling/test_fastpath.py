@@ -1,0 +1,66 @@
+"""svll's faster vision forwards (svll.modeling.fastpath) give the stock forwards' outputs and gradients, to float
+rounding, and fall back to the stock forward where they do not apply."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+
+from svll.modeling import build_tiny_model, load_model_and_processor
+from svll.modeling.collate import StepEncoder, pad_batch
+from svll.modeling.fastpath import FAST_PATH_ATTR, apply_fast_paths
+
+
+@pytest.fixture(scope="module")
+def pair():
+    model, processor = build_tiny_model("xs", seed=0)
+    fast = copy.deepcopy(model)
+    assert apply_fast_paths(fast) == ["Qwen2_5_VLVisionAttention", "Qwen2_5_VisionPatchEmbed"]
+    return model, fast, processor
+
+
+def _batch(processor, steps):
+    enc = StepEncoder(processor, history="full")
+    return pad_batch([enc.encode(s) for s in steps], pad_token_id=processor.tokenizer.pad_token_id)
+
+
+def test_logits_and_gradients_match_the_stock_forwards(pair, sample_steps):
+    model, fast, processor = pair
+    batch = _batch(processor, sample_steps[:4])
+    assert batch["image_grid_thw"].shape[0] >= 2  # several images: the batched attention path runs
+    outs = []
+    for m in (model, fast):
+        m.train()
+        m.zero_grad()
+        out = m(**batch, use_cache=False)
+        out.loss.backward()
+        outs.append((out.logits.detach(), {n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None}))
+    (la, ga), (lb, gb) = outs
+    assert torch.allclose(la, lb, atol=1e-5, rtol=1e-5)
+    assert ga.keys() == gb.keys() and any("patch_embed" in n for n in ga)
+    for n in ga:
+        assert torch.allclose(ga[n], gb[n], atol=1e-5, rtol=1e-4), n
+
+
+def test_unequal_pieces_fall_back_to_the_stock_loop(pair):
+    model, fast, _ = pair
+    attn, fast_attn = model.model.visual.blocks[0].attn, fast.model.visual.blocks[0].attn
+    dim = attn.dim
+    x = torch.randn(10, dim)
+    cos, sin = torch.randn(10, attn.head_dim), torch.randn(10, attn.head_dim)
+    for cu in (torch.tensor([0, 4, 10]), torch.tensor([0, 5, 10])):  # unequal (stock loop), equal (one batch)
+        with torch.no_grad():
+            a = attn(x, cu_seqlens=cu, position_embeddings=(cos, sin))
+            b = fast_attn(x, cu_seqlens=cu, position_embeddings=(cos, sin))
+        assert torch.allclose(a, b, atol=1e-6), cu
+
+
+def test_applied_on_load_once_and_off_with_the_setting(tiny_model_dir):
+    on, _ = load_model_and_processor(str(tiny_model_dir))
+    off, _ = load_model_and_processor(str(tiny_model_dir), fast_path=False)
+    assert getattr(on.model.visual.patch_embed, FAST_PATH_ATTR, False)
+    assert not getattr(off.model.visual.patch_embed, FAST_PATH_ATTR, False)
+    assert apply_fast_paths(on) == []  # already applied
+    assert "forward" not in vars(off.model.visual.blocks[0].attn)
