@@ -9,7 +9,7 @@ the same order (same seed), with the same trainable parameters — everything bu
 the merger trains, svll's Stage-2 default — and the same training arguments (svll's one
 config→args function: fp32, no gradient checkpointing, constant learning rate).
 
-- trl: ``trl.SFTTrainer`` as shipped, the vision encoder frozen by ``requires_grad=False`` (patch
+- trl: ``trl.SFTTrainer`` as shipped, on transformers' own forwards (``fast_path=False``), the vision encoder frozen by ``requires_grad=False`` (patch
   embedding and blocks; trl has no switch of its own for it). Its loss is trl's (the fused LM head,
   with its entropy and token-accuracy metrics). trl's ``SFTTrainer`` does take this VLM data
   directly: ``--trl-collator trl`` feeds it conversational prompt/completion rows and its own
@@ -18,7 +18,8 @@ config→args function: fp32, no gradient checkpointing, constant learning rate)
   two losses can be compared number for number.
 - svll: the Stage 2 trainer as ``svll.trainers.sft.run_sft`` builds it (``freeze_vision_encoder``,
   which runs the frozen encoder under ``no_grad``; the training steps encoded once before the first
-  step, ``train.pre_encode``, so a step gathers and pads tensors; ``SFTCollator(targets_only=True)``,
+  step, ``train.pre_encode``, their mrope positions with them, so a step gathers and pads tensors; svll's
+  faster vision forwards, ``model.fast_path``; ``SFTCollator(targets_only=True)``,
   logits only at the positions that predict a target token), from ``configs/tiny/stage2.yaml``. trl
   keeps its per-step collation. svll's encoding pass is printed; the ``amortised`` ratio adds it
   spread over the run's steps (the worst case: this run is one epoch, where the encoding is all the
@@ -111,19 +112,22 @@ def build_svll(cfg: Any, loaded: tuple[Any, Any] | None = None) -> Any:
 
     from svll.modeling import freeze_vision_encoder, load_model_and_processor
     from svll.modeling.collate import SFTCollator
+    from svll.modeling.logprobs import find_vl_model
     from svll.trainers import sft
     from svll.trainers.args import to_training_arguments
 
     set_seed(cfg.seed)
     model, processor = loaded or load_model_and_processor(cfg.model.name_or_path, dtype=cfg.model.dtype,
-                                                          attn_implementation=cfg.model.attn_implementation)
+                                                          attn_implementation=cfg.model.attn_implementation,
+                                                          fast_path=cfg.model.fast_path)
     freeze_vision_encoder(model, train_merger=cfg.freeze.train_merger)
     steps, encoder = _steps_and_encoder(cfg, processor)
     args = to_training_arguments(cfg)
     args.disable_tqdm = True
     # The training set encoded once, as run_sft does by default (train.pre_encode); timed apart.
     start = time.perf_counter()
-    dataset, _ = sft.training_dataset(encoder, steps, cfg.train.pre_encode, progress=False)
+    dataset, _ = sft.training_dataset(encoder, steps, cfg.train.pre_encode, progress=False,
+                                      positions=find_vl_model(model).get_rope_index)
     ENCODE_SECONDS.append(time.perf_counter() - start)
     return sft.SFTTrainer(
         model=model,
@@ -145,7 +149,7 @@ def build_trl(cfg: Any, collator_mode: str) -> Any:
     from svll.trainers.common import images_kwargs, records_dataset
 
     model, processor = load_model_and_processor(cfg.model.name_or_path, dtype=cfg.model.dtype,
-                                                attn_implementation=cfg.model.attn_implementation)
+                                                attn_implementation=cfg.model.attn_implementation, fast_path=False)
     for name, p in model.named_parameters():
         if ".visual." in f".{name}" and ".merger." not in name:
             p.requires_grad_(False)

@@ -109,6 +109,7 @@ LATER_DEFAULTS: dict[str, Any] = {
     "vision_learning_rate": None,  # train.*, Stages 1-2
     "merger_learning_rate": None,
     "pre_encode": "auto",  # train.*, Stages 1-2: the same batches either way
+    "fast_path": True,  # model.*: the same arithmetic as the stock forwards, rounding aside
     "history_actions": "attempted",  # eval.*; the prefs step's (resolved)
     "mistake_history": "attempted",  # the data step's (resolved)
     "protocol": "paper",  # eval.*
