@@ -18,7 +18,8 @@ config→args function: fp32, no gradient checkpointing, constant learning rate)
   two losses can be compared number for number.
 - svll: the Stage 2 trainer as ``svll.trainers.sft.run_sft`` builds it (``freeze_vision_encoder``,
   which runs the frozen encoder under ``no_grad``; the training steps encoded once before the first
-  step, ``train.pre_encode``, their mrope positions with them, so a step gathers and pads tensors; svll's
+  step, ``train.pre_encode``, their mrope positions with them and, the encoder being frozen, its outputs in
+  place of the pixels, so a step gathers and pads tensors and runs the merger; svll's
   faster vision forwards, ``model.fast_path``; ``SFTCollator(targets_only=True)``,
   logits only at the positions that predict a target token), from ``configs/tiny/stage2.yaml``. trl
   keeps its per-step collation. svll's encoding pass is printed; the ``amortised`` ratio adds it
@@ -110,7 +111,7 @@ def build_svll(cfg: Any, loaded: tuple[Any, Any] | None = None) -> Any:
     ``loaded``: ``(model, processor)`` in memory instead of loading ``cfg.model.name_or_path``."""
     from transformers import set_seed
 
-    from svll.modeling import freeze_vision_encoder, load_model_and_processor
+    from svll.modeling import freeze_vision_encoder, load_model_and_processor, vision_tower
     from svll.modeling.collate import SFTCollator
     from svll.modeling.logprobs import find_vl_model
     from svll.trainers import sft
@@ -127,7 +128,7 @@ def build_svll(cfg: Any, loaded: tuple[Any, Any] | None = None) -> Any:
     # The training set encoded once, as run_sft does by default (train.pre_encode); timed apart.
     start = time.perf_counter()
     dataset, _ = sft.training_dataset(encoder, steps, cfg.train.pre_encode, progress=False,
-                                      positions=find_vl_model(model).get_rope_index)
+                                      positions=find_vl_model(model).get_rope_index, tower=vision_tower(model))
     ENCODE_SECONDS.append(time.perf_counter() - start)
     return sft.SFTTrainer(
         model=model,

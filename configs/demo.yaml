@@ -7,8 +7,9 @@
 # from-scratch vision encoder trains (freeze.vision_encoder: false), and more steps keep helping (the
 # Direct Stage 2 recipe: 0.59 -> 0.67 next-action accuracy from 4,000 to 8,000 steps; on the encoded
 # path 0.52 -> 0.62 from 3,500 to 7,000), so Stage 2 gets most of the 20 minutes: Stage 1 1,500 steps,
-# Stage 2 and Direct Stage 2 7,000 each, side by side on the two cores (until 2026-12-16: 3,500 each, one
-# after the other). Measured: README "Measured" and docs/results.md.
+# Stage 2 and Direct Stage 2 10,000 each, side by side on the two cores (until 2026-12-16: 3,500 each, one
+# after the other; until 2026-12-18: 7,000, before svll's faster vision forwards, model.fast_path).
+# Measured: README "Headline results" and docs/results.md.
 # Stages 1-2 encode their training steps once before the first step (train.pre_encode, auto: ~0.3 GB here),
 # so a step only gathers tensors and no data-loader worker is needed (benchmarks/train_throughput.py).
 # jobs (unset: one per core) runs the steps whose inputs are ready side by side, one process each with
@@ -39,7 +40,7 @@ stage2:
     freeze: {vision_encoder: false}
     prompt: {system: "Next action."}
     data: {eval_fraction: 0.05}
-    train: {max_steps: 7000, batch_size: 8, learning_rate: 2.0e-3, warmup_ratio: 0.05, lr_scheduler: cosine,
+    train: {max_steps: 10000, batch_size: 8, learning_rate: 2.0e-3, warmup_ratio: 0.05, lr_scheduler: cosine,
             logging_steps: 100, save_steps: 1000, save_total_limit: 1, dataloader_workers: 0}
 direct_stage2:
   overrides: {}            # the ablation differs from Stage 2 only in starting from the base

@@ -178,6 +178,8 @@ def test_pre_encoded_training_follows_the_per_step_collators_curve(tiny_model_di
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
     assert ra["performance"]["pre_encoded"] and not rb["performance"]["pre_encoded"]
     assert ra["performance"]["steps"] == ra["data"]["train_steps"] == 24
+    # The encoder is frozen (the tiny configs' default): the encoded steps keep its outputs, not their pixels.
+    assert ra["performance"]["encoder_output_steps"] == 24 and ra["performance"]["compact_steps"] == 0
     assert ra.get("eval") == rb.get("eval") and ("eval" in ra) == (eval_fraction > 0)
 
 

@@ -66,6 +66,7 @@ class EncodedStep:
     image_grid_thw: torch.Tensor  # (N, 3)
     prompt_length: int
     position_ids: torch.Tensor | None = None  # (3, L) mrope positions, when computed at encoding time
+    vision_features: torch.Tensor | None = None  # (P, hidden) a frozen encoder's outputs, in place of the pixels
 
 
 @dataclass
@@ -288,7 +289,9 @@ def pad_batch(
         ``pixel_values``: ``(sum P, D)``; ``image_grid_thw``: ``(sum N, 3)``; and, when every step carries
         its mrope positions (:func:`svll.modeling.encoded.encode_steps` with ``positions``),
         ``position_ids``: ``(3, B, L_max)``, 0 at padding, as the model's ``get_rope_index`` gives them for
-        this batch (so the model does not compute them again).
+        this batch (so the model does not compute them again); when every step carries its frozen encoder's
+        outputs instead of pixels (``encode_steps`` with ``tower``), ``vision_features`` ``(sum P, hidden)`` in
+        place of ``pixel_values`` (:mod:`svll.modeling.tower_cache`).
     """
     longest = max(e.input_ids.numel() for e in encoded)
     batch: dict[str, list[torch.Tensor]] = {"input_ids": [], "attention_mask": [], "mm_token_type_ids": []}
@@ -312,7 +315,10 @@ def pad_batch(
         rows = [torch.nn.functional.pad(e.position_ids, (0, longest - e.position_ids.shape[1]) if padding_side == "right"
                                         else (longest - e.position_ids.shape[1], 0)) for e in encoded]
         out["position_ids"] = torch.stack(rows, dim=1)
-    out["pixel_values"] = torch.cat([e.pixel_values for e in encoded])
+    if all(e.vision_features is not None for e in encoded):
+        out["vision_features"] = torch.cat([e.vision_features for e in encoded])
+    else:
+        out["pixel_values"] = torch.cat([e.pixel_values for e in encoded])
     out["image_grid_thw"] = torch.cat([e.image_grid_thw for e in encoded])
     return out
 

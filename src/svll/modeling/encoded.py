@@ -28,6 +28,7 @@ from torch.utils.data import Dataset
 
 from svll.data.records import Step
 from svll.modeling.collate import EncodedStep, StepEncoder, load_images
+from svll.modeling.tower_cache import encoder_features
 from svll.progress import progress_bar
 
 __all__ = ["CompactPixels", "EncodedSteps", "compact_pixels", "encode_steps", "estimated_bytes", "step_positions"]
@@ -148,16 +149,19 @@ class _Stored:
     input_ids: torch.Tensor
     labels: torch.Tensor
     mm_token_type_ids: torch.Tensor
-    pixels: CompactPixels | torch.Tensor
+    pixels: CompactPixels | torch.Tensor | None
     image_grid_thw: torch.Tensor
     prompt_length: int
     position_ids: torch.Tensor | None = None
+    features: torch.Tensor | None = None
 
     @property
     def nbytes(self) -> int:
         tensors = (self.input_ids, self.labels, self.mm_token_type_ids)
-        tensors += (self.position_ids,) if self.position_ids is not None else ()
+        tensors += tuple(t for t in (self.position_ids, self.features) if t is not None)
         tokens = sum(t.numel() * t.element_size() for t in tensors)
+        if self.pixels is None:
+            return tokens + self.image_grid_thw.numel() * self.image_grid_thw.element_size()
         pix = self.pixels.nbytes if isinstance(self.pixels, CompactPixels) else (
             self.pixels.numel() * self.pixels.element_size())
         return tokens + pix + self.image_grid_thw.numel() * self.image_grid_thw.element_size()
@@ -180,12 +184,18 @@ def step_positions(positions: PositionFn, e: EncodedStep) -> torch.Tensor:
 
 
 def _store(e: EncodedStep, layout: dict[str, int], images: Sequence[Image.Image] | None = None,
-           positions: PositionFn | None = None) -> _Stored:
+           positions: PositionFn | None = None, tower: torch.nn.Module | None = None) -> _Stored:
+    pos = step_positions(positions, e) if positions is not None else None
+    if tower is not None:  # the frozen encoder's outputs replace the pixels
+        feats = (encoder_features(tower, e.pixel_values, e.image_grid_thw) if e.image_grid_thw.numel()
+                 else torch.zeros(0, tower.config.hidden_size))
+        return _Stored(e.input_ids.clone(), e.labels.clone(), e.mm_token_type_ids.clone(), None,
+                       e.image_grid_thw.clone(), e.prompt_length, pos, feats)
     compact = compact_pixels(e.pixel_values, images=images, grids=e.image_grid_thw, **layout)
     # Token tensors are cloned out of the processor's batch tensors, which they would otherwise keep alive.
     return _Stored(e.input_ids.clone(), e.labels.clone(), e.mm_token_type_ids.clone(),
                    compact if compact is not None else e.pixel_values.clone(), e.image_grid_thw.clone(),
-                   e.prompt_length, step_positions(positions, e) if positions is not None else None)
+                   e.prompt_length, pos)
 
 
 class EncodedSteps(Dataset):
@@ -197,17 +207,22 @@ class EncodedSteps(Dataset):
 
     Attributes:
         n_compact: steps whose pixels are kept as byte codes (the rest as float32).
+        n_features: steps kept as their frozen encoder's outputs instead of pixels.
     """
 
     def __init__(self, stored: Sequence[_Stored]) -> None:
         self._items = list(stored)
         self.n_compact = sum(isinstance(s.pixels, CompactPixels) for s in self._items)
+        self.n_features = sum(s.features is not None for s in self._items)
 
     def __len__(self) -> int:
         return len(self._items)
 
     def __getitem__(self, i: int) -> EncodedStep:
         s = self._items[i]
+        if s.pixels is None:  # a frozen encoder's outputs instead
+            return EncodedStep(s.input_ids, s.labels, s.mm_token_type_ids, torch.zeros(0), s.image_grid_thw,
+                               s.prompt_length, s.position_ids, s.features)
         pixels = s.pixels.decode() if isinstance(s.pixels, CompactPixels) else s.pixels
         return EncodedStep(s.input_ids, s.labels, s.mm_token_type_ids, pixels, s.image_grid_thw, s.prompt_length,
                            s.position_ids)
@@ -229,22 +244,24 @@ ENCODE_CHUNK = 64
 
 
 def _encode_chunk(encoder: StepEncoder, steps: Sequence[Step], layout: dict[str, int],
-                  positions: PositionFn | None = None) -> list[_Stored]:
+                  positions: PositionFn | None = None, tower: torch.nn.Module | None = None) -> list[_Stored]:
     images = [load_images(s) for s in steps]
     encoded = encoder.encode_many(list(steps), images=images)
-    return [_store(e, layout, imgs, positions) for e, imgs in zip(encoded, images)]
+    return [_store(e, layout, imgs, positions, tower) for e, imgs in zip(encoded, images)]
 
 
-def estimated_bytes(encoder: StepEncoder, steps: Sequence[Step], *, sample: int = 16) -> int:
-    """Memory :func:`encode_steps` would take for ``steps``, from the first ``sample`` of them."""
+def estimated_bytes(encoder: StepEncoder, steps: Sequence[Step], *, sample: int = 16,
+                    tower: torch.nn.Module | None = None) -> int:
+    """Memory :func:`encode_steps` would take for ``steps`` (with ``tower``: keeping its outputs), from the
+    first ``sample`` of them."""
     if not steps:
         return 0
-    head = _encode_chunk(encoder, steps[:sample], _patch_layout(encoder))
+    head = _encode_chunk(encoder, steps[:sample], _patch_layout(encoder), tower=tower)
     return int(sum(s.nbytes for s in head) / len(head) * len(steps))
 
 
 def encode_steps(encoder: StepEncoder, steps: Sequence[Step], *, progress: bool = True,
-                 positions: PositionFn | None = None) -> EncodedSteps:
+                 positions: PositionFn | None = None, tower: torch.nn.Module | None = None) -> EncodedSteps:
     """Encode every step once (:meth:`StepEncoder.encode_many`), with a progress bar / line ``encode``.
 
     Args:
@@ -255,6 +272,10 @@ def encode_steps(encoder: StepEncoder, steps: Sequence[Step], *, progress: bool 
             step's mrope positions are computed here too (:func:`step_positions`), and batches carry them as
             ``position_ids``, which the model would otherwise compute on every step (~5% of a demo step).
             ``None``: the model computes them.
+        tower: a frozen vision tower (``model.model.visual``): each step keeps the tower's outputs instead of
+            its pixels (:func:`svll.modeling.tower_cache.encoder_features`), and batches carry them as
+            ``vision_features``; the trainer runs only the merger on them. Only for a tower that does not
+            train. ``None``: the pixels are kept.
 
     Raises:
         DataError: a step without an action, an unreadable image or a step over ``max_length``,
@@ -266,7 +287,7 @@ def encode_steps(encoder: StepEncoder, steps: Sequence[Step], *, progress: bool 
     try:
         for k in range(0, len(steps), ENCODE_CHUNK):
             chunk = steps[k : k + ENCODE_CHUNK]
-            stored.extend(_encode_chunk(encoder, chunk, layout, positions))
+            stored.extend(_encode_chunk(encoder, chunk, layout, positions, tower))
             bar.update(len(chunk))
     finally:
         bar.close()

@@ -40,6 +40,7 @@ from svll.modeling.collate import SFTCollator, StepEncoder
 from svll.modeling.encoded import PositionFn, encode_steps, estimated_bytes
 from svll.modeling.freeze import vision_tower
 from svll.modeling.logprobs import find_vl_model
+from svll.modeling.tower_cache import features_to_encoder_outputs
 from svll.trainers.args import to_training_arguments
 from svll.trainers.common import (
     ResumeAtEndMixin,
@@ -77,8 +78,11 @@ class SFTTrainer(ResumeAtEndMixin, ResumeFullWeightsMixin, Trainer):
         super().__init__(*args, **kwargs)
 
     def compute_loss(self, model: Any, inputs: dict[str, Any], *args: Any, **kwargs: Any) -> Any:
-        """The stock loss, with ``use_cache=False``: Qwen2.5-VL builds a KV cache on every forward while its
-        config's ``use_cache`` is on (the default), which training never reads."""
+        """The stock loss, with ``use_cache=False`` (Qwen2.5-VL builds a KV cache on every forward while its
+        config's ``use_cache`` is on, the default, which training never reads), and with a batch's cached
+        encoder outputs (``vision_features``) merged into ``mm_encoder_outputs``
+        (:func:`svll.modeling.tower_cache.features_to_encoder_outputs`)."""
+        inputs = features_to_encoder_outputs(model, inputs)  # a frozen encoder's cached outputs: the merger only
         return super().compute_loss(model, {**inputs, "use_cache": False}, *args, **kwargs)
 
     def create_optimizer(self, model: Any = None) -> Any:
@@ -166,7 +170,7 @@ PRE_ENCODE_AUTO_MAX_BYTES = 4 << 30
 
 def training_dataset(
     encoder: StepEncoder, steps: list[Step], pre_encode: bool | str, *, draws: int | None = None, progress: bool = True,
-    positions: PositionFn | None = None,
+    positions: PositionFn | None = None, tower: nn.Module | None = None,
 ) -> tuple[Dataset, dict[str, Any]]:
     """The Trainer's dataset: the steps encoded once (:func:`svll.modeling.encoded.encode_steps`), or rows
     the collator encodes batch by batch. Both give :class:`SFTCollator` the same tensors in the same order.
@@ -182,6 +186,9 @@ def training_dataset(
         progress: show the encoding's progress.
         positions: the model's ``get_rope_index``: the encoded steps carry their mrope positions too
             (:func:`svll.modeling.encoded.encode_steps`); unused on the per-step path.
+        tower: the frozen vision tower (``freeze.vision_encoder``): the encoded steps keep its outputs instead
+            of their pixels, so a step runs only the merger (:mod:`svll.modeling.tower_cache`); under ``auto``,
+            when those outputs would pass the memory bound and the pixels would not, the pixels are kept.
 
     Returns:
         ``(dataset, info)``; ``info`` (for the report's ``performance``) says which path was taken, and for
@@ -191,7 +198,12 @@ def training_dataset(
         log.info("pre_encode auto: %d steps drawn of %d, less than one epoch; encoding batch by batch", draws, len(steps))
         pre_encode = False
     if pre_encode == "auto":
-        estimate = estimated_bytes(encoder, steps)
+        estimate = estimated_bytes(encoder, steps, tower=tower)
+        if tower is not None and estimate > PRE_ENCODE_AUTO_MAX_BYTES:
+            log.info("pre_encode auto: the frozen encoder's outputs, ~%.1f GiB for %d steps, are over %.0f GiB; "
+                     "keeping the pixels", estimate / (1 << 30), len(steps), PRE_ENCODE_AUTO_MAX_BYTES / (1 << 30))
+            tower = None
+            estimate = estimated_bytes(encoder, steps)
         pre_encode = estimate <= PRE_ENCODE_AUTO_MAX_BYTES
         if not pre_encode:
             log.info("pre_encode auto: ~%.1f GiB estimated for %d steps, over %.0f GiB; encoding batch by batch",
@@ -199,12 +211,13 @@ def training_dataset(
     if not pre_encode:
         return records_dataset([s.to_dict() for s in steps], [s.images for s in steps]), {"pre_encoded": False}
     start = time.perf_counter()
-    encoded = encode_steps(encoder, steps, progress=progress, positions=positions)
+    encoded = encode_steps(encoder, steps, progress=progress, positions=positions, tower=tower)
     seconds = time.perf_counter() - start
-    log.info("encoded %d steps in %.1f s, %.1f MiB in memory (%d with byte-coded pixels)",
-             len(encoded), seconds, encoded.nbytes / (1 << 20), encoded.n_compact)
+    log.info("encoded %d steps in %.1f s, %.1f MiB in memory (%d with byte-coded pixels, %d as encoder outputs)",
+             len(encoded), seconds, encoded.nbytes / (1 << 20), encoded.n_compact, encoded.n_features)
     return encoded, {"pre_encoded": True, "encode_s": round(seconds, 2), "encoded_mib": round(encoded.nbytes / (1 << 20), 1),
-                     "compact_steps": encoded.n_compact, "steps": len(encoded)}
+                     "compact_steps": encoded.n_compact, "encoder_output_steps": encoded.n_features,
+                     "steps": len(encoded)}
 
 
 @dataclass
@@ -262,8 +275,9 @@ def run_sft(cfg: SFTStageConfig, *, progress: bool = True) -> SFTResult:
     t = cfg.train
     draws = (t.max_steps * t.batch_size * t.grad_accum * args.world_size if t.max_steps > 0
              else math.ceil(t.epochs * len(train_steps)))
-    train_dataset, encoded_info = training_dataset(encoder, train_steps, t.pre_encode, draws=draws, progress=progress,
-                                                   positions=find_vl_model(model).get_rope_index)
+    train_dataset, encoded_info = training_dataset(
+        encoder, train_steps, t.pre_encode, draws=draws, progress=progress,
+        positions=find_vl_model(model).get_rope_index, tower=vision_tower(model) if cfg.freeze.vision_encoder else None)
     progress_cbs = progress_callbacks(args, progress)
     trainer = SFTTrainer(
         model=model,
