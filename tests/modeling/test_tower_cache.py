@@ -10,7 +10,12 @@ import torch
 from svll.modeling import freeze_vision_encoder, vision_tower
 from svll.modeling.collate import StepEncoder, pad_batch
 from svll.modeling.encoded import encode_steps
-from svll.modeling.tower_cache import FEATURES_KEY, encoder_features, features_to_encoder_outputs, merged_embeddings
+from svll.modeling.tower_cache import (
+    FEATURES_KEY,
+    encoder_features,
+    features_to_encoder_outputs,
+    merged_embeddings,
+)
 
 
 def test_the_merger_on_cached_outputs_is_the_towers_forward(tiny, sample_steps):
