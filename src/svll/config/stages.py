@@ -119,7 +119,9 @@ class SFTTrainSection(TrainSection):
         "in memory, ~40 KB per 112 px frame) so a step only gathers tensors and needs no data-loader worker; "
         "false: tokenise and process the images of every batch as it is drawn (for data too big for memory); "
         "auto: pre-encode when the run draws every step at least once on average (max_steps x batch >= steps) and "
-        "the estimate stays under 4 GiB.",
+        "the estimate stays under 4 GiB. With freeze.vision_encoder the frozen encoder's outputs are kept instead "
+        "of the pixels, so a step runs only the merger (under auto only when those fit in 4 GiB; else the pixels "
+        "are kept).",
     )
 
 

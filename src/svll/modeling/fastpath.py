@@ -6,7 +6,7 @@ transformers computes them in ways that cost much more than the arithmetic they 
   product with each filter: a matrix product ``[N, C·T·P·P] @ [C·T·P·P, D]``. On a CPU the convolution's
   backward took 5.2 ms a step of the demo's ~50 ms (its forward 1.7 ms); the same product as ``F.linear``
   takes a fraction of that. The weight keeps its ``Conv3d`` shape (checkpoints are unchanged), seen through
-  a view.
+  a view. (A frozen encoder's patch embedding runs so too, without autograd: :mod:`svll.modeling.freeze`.)
 - **Vision attention** under ``sdpa`` runs one attention call per image (full-attention
   layers) or per window (windowed layers): ``cu_seqlens`` splits the sequence and a Python loop calls the
   kernel on each piece. When all pieces are the same length (every frame the same size, as in svll's data),
@@ -30,6 +30,19 @@ from torch import nn
 
 FAST_PATH_ATTR = "_svll_fast_path"
 """Set on a module whose forward was swapped (so applying twice is a no-op)."""
+
+
+def is_patchify_conv(module: nn.Module) -> bool:
+    """A patch embedding whose ``proj`` is a Conv3d with kernel equal to stride, unpadded: one dot product per
+    non-overlapping patch."""
+    proj = getattr(module, "proj", None)
+    return (
+        isinstance(proj, nn.Conv3d)
+        and tuple(proj.kernel_size) == tuple(proj.stride)
+        and all(p == 0 for p in proj.padding)  # type: ignore[union-attr]
+        and tuple(proj.dilation) == (1, 1, 1)
+        and proj.groups == 1
+    )
 
 
 def patch_embed_forward(self: Any, hidden_states: torch.Tensor) -> torch.Tensor:
@@ -99,8 +112,7 @@ def apply_fast_paths(model: nn.Module) -> list[str]:
         name = type(module).__name__
         if getattr(module, FAST_PATH_ATTR, False):
             continue
-        if name == "Qwen2_5_VisionPatchEmbed" and isinstance(getattr(module, "proj", None), nn.Conv3d) \
-                and tuple(module.proj.kernel_size) == tuple(module.proj.stride):
+        if name == "Qwen2_5_VisionPatchEmbed" and is_patchify_conv(module):
             module.forward = types.MethodType(patch_embed_forward, module)
         elif name == "Qwen2_5_VLVisionAttention" and hasattr(module, "qkv") and hasattr(module, "scaling"):
             module.forward = types.MethodType(make_vision_attention_forward(module.forward), module)

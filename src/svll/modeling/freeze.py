@@ -9,6 +9,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from svll.modeling.fastpath import is_patchify_conv, patch_embed_forward
+
 
 @dataclass(frozen=True)
 class TrainableSummary:
@@ -41,32 +43,10 @@ def _no_grad_forward(self: nn.Module, *args: Any, **kwargs: Any) -> Any:
         return type(self).forward(self, *args, **kwargs)
 
 
-def _is_patchify_conv(module: nn.Module) -> bool:
-    """A Conv3d whose kernel equals its stride, unpadded: one dot product per non-overlapping patch."""
-    proj = getattr(module, "proj", None)
-    return (
-        isinstance(proj, nn.Conv3d)
-        and tuple(proj.kernel_size) == tuple(proj.stride)
-        and all(p == 0 for p in proj.padding)  # type: ignore[union-attr]
-        and tuple(proj.dilation) == (1, 1, 1)
-        and proj.groups == 1
-        and hasattr(module, "embed_dim")
-    )
-
-
 def _no_grad_patch_embed(self: nn.Module, hidden_states: torch.Tensor) -> torch.Tensor:
-    """Qwen2-VL's patch embedding as the matmul it is: ``(P, C·T·ps·ps) @ W^T`` → ``(P, embed_dim)``.
-
-    The stock module views each flattened patch as a ``(C, T, ps, ps)`` volume and convolves it
-    with a kernel of exactly that size and stride, i.e. one dot product per patch; ``F.linear`` on the
-    flattened weight computes the same numbers (to float rounding) several times faster than Conv3d
-    on CPU and on GPUs.
-    """
-    proj = self.proj
-    weight = proj.weight
+    """The patch embedding as the matmul it is (:func:`svll.modeling.fastpath.patch_embed_forward`), without autograd."""
     with torch.no_grad():
-        x = hidden_states.to(weight.dtype).reshape(-1, weight[0].numel())
-        return torch.nn.functional.linear(x, weight.reshape(weight.size(0), -1), proj.bias).view(-1, self.embed_dim)
+        return patch_embed_forward(self, hidden_states)
 
 
 def run_without_grad(module: nn.Module) -> None:
@@ -80,7 +60,7 @@ def run_without_grad(module: nn.Module) -> None:
     """
     if getattr(module, "_svll_no_grad", False):
         return
-    impl = _no_grad_patch_embed if _is_patchify_conv(module) else _no_grad_forward
+    impl = _no_grad_patch_embed if is_patchify_conv(module) else _no_grad_forward
     module.forward = types.MethodType(impl, module)  # type: ignore[method-assign]
     module._svll_detach_hook = module.register_forward_hook(_detach_output)  # type: ignore[attr-defined]
     module._svll_no_grad = True  # type: ignore[attr-defined]
