@@ -64,3 +64,20 @@ def test_applied_on_load_once_and_off_with_the_setting(tiny_model_dir):
     assert not getattr(off.model.visual.patch_embed, FAST_PATH_ATTR, False)
     assert apply_fast_paths(on) == []  # already applied
     assert "forward" not in vars(off.model.visual.blocks[0].attn)
+
+
+def test_a_deep_copy_falls_back_to_its_own_weights(pair):
+    """trl's reference copies and ``copy.deepcopy`` rebind the swapped forward to the copy, the stock fallback too."""
+    _, fast, _ = pair
+    clone = copy.deepcopy(fast)
+    attn = clone.model.visual.blocks[0].attn
+    with torch.no_grad():
+        attn.qkv.weight.add_(1.0)
+    x = torch.randn(10, attn.dim)
+    cos, sin = torch.randn(10, attn.head_dim), torch.randn(10, attn.head_dim)
+    cu = torch.tensor([0, 4, 10])  # unequal: the stock forward runs
+    with torch.no_grad():
+        got = attn(x, cu_seqlens=cu, position_embeddings=(cos, sin))
+        own = type(attn).forward(attn, x, cu_seqlens=cu, position_embeddings=(cos, sin))
+        original = fast.model.visual.blocks[0].attn(x, cu_seqlens=cu, position_embeddings=(cos, sin))
+    assert torch.equal(got, own) and not torch.allclose(got, original)

@@ -67,37 +67,31 @@ def _equal_pieces(cu_seqlens: torch.Tensor, total: int) -> int | None:
     return int(lengths[0])
 
 
-def make_vision_attention_forward(stock: Any) -> Any:
-    """A ``Qwen2_5_VLVisionAttention.forward`` that attends over equal pieces in one batched call.
+def vision_attention_forward(self: Any, hidden_states: torch.Tensor, cu_seqlens: torch.Tensor,
+                             position_embeddings: tuple[torch.Tensor, torch.Tensor] | None = None,
+                             max_seqlen: int | None = None, **kwargs: Any) -> torch.Tensor:
+    """``Qwen2_5_VLVisionAttention.forward`` over equal pieces in one batched ``sdpa`` call.
 
-    Args:
-        stock: the module's own bound forward, used for flash attention and for pieces of unequal length.
-
-    Returns:
-        the forward (to be bound to the module): ``hidden_states [S, dim]``, ``cu_seqlens [n + 1]``,
-        ``position_embeddings (cos, sin) [S, head_dim]`` → ``[S, dim]``.
+    ``hidden_states [S, dim]``, ``cu_seqlens [n + 1]``, ``position_embeddings (cos, sin) [S, head_dim]`` →
+    ``[S, dim]``. Pieces of unequal length, and other attention kernels, take the class's own forward (bound
+    as a method, not a closure over one, so a deep copy of the model calls its own copy).
     """
     from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import apply_rotary_pos_emb_vision
 
-    def forward(self: Any, hidden_states: torch.Tensor, cu_seqlens: torch.Tensor,
-                position_embeddings: tuple[torch.Tensor, torch.Tensor] | None = None, max_seqlen: int | None = None,
-                **kwargs: Any) -> torch.Tensor:
-        impl = self.config._attn_implementation
-        seq = hidden_states.shape[0]
-        piece = _equal_pieces(cu_seqlens, seq) if impl == "sdpa" and position_embeddings is not None else None
-        if piece is None:
-            return stock(hidden_states, cu_seqlens, position_embeddings=position_embeddings, max_seqlen=max_seqlen,
-                         **kwargs)
-        n = seq // piece
-        q, k, v = self.qkv(hidden_states).reshape(seq, 3, self.num_heads, -1).permute(1, 0, 2, 3).unbind(0)
-        cos, sin = position_embeddings
-        q, k = apply_rotary_pos_emb_vision(q, k, cos, sin)  # [S, heads, head_dim]
-        q, k, v = (t.reshape(n, piece, self.num_heads, -1).transpose(1, 2) for t in (q, k, v))  # [n, heads, L, d]
-        dropout = self.attention_dropout if self.training else 0.0
-        out = F.scaled_dot_product_attention(q, k, v, dropout_p=dropout, scale=self.scaling)
-        return self.proj(out.transpose(1, 2).reshape(seq, -1))
-
-    return forward
+    seq = hidden_states.shape[0]
+    sdpa = self.config._attn_implementation == "sdpa" and position_embeddings is not None
+    piece = _equal_pieces(cu_seqlens, seq) if sdpa else None
+    if piece is None:
+        return type(self).forward(self, hidden_states, cu_seqlens, position_embeddings=position_embeddings,
+                                  max_seqlen=max_seqlen, **kwargs)
+    n = seq // piece
+    q, k, v = self.qkv(hidden_states).reshape(seq, 3, self.num_heads, -1).permute(1, 0, 2, 3).unbind(0)
+    cos, sin = position_embeddings
+    q, k = apply_rotary_pos_emb_vision(q, k, cos, sin)  # [S, heads, head_dim]
+    q, k, v = (t.reshape(n, piece, self.num_heads, -1).transpose(1, 2) for t in (q, k, v))  # [n, heads, L, d]
+    dropout = self.attention_dropout if self.training else 0.0
+    out = F.scaled_dot_product_attention(q, k, v, dropout_p=dropout, scale=self.scaling)
+    return self.proj(out.transpose(1, 2).reshape(seq, -1))
 
 
 def apply_fast_paths(model: nn.Module) -> list[str]:
@@ -115,7 +109,7 @@ def apply_fast_paths(model: nn.Module) -> list[str]:
         if name == "Qwen2_5_VisionPatchEmbed" and is_patchify_conv(module):
             module.forward = types.MethodType(patch_embed_forward, module)
         elif name == "Qwen2_5_VLVisionAttention" and hasattr(module, "qkv") and hasattr(module, "scaling"):
-            module.forward = types.MethodType(make_vision_attention_forward(module.forward), module)
+            module.forward = types.MethodType(vision_attention_forward, module)
         else:
             continue
         setattr(module, FAST_PATH_ATTR, True)
