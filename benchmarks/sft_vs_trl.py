@@ -111,7 +111,7 @@ def build_svll(cfg: Any, loaded: tuple[Any, Any] | None = None) -> Any:
     ``loaded``: ``(model, processor)`` in memory instead of loading ``cfg.model.name_or_path``."""
     from transformers import set_seed
 
-    from svll.modeling import freeze_vision_encoder, load_model_and_processor, vision_tower
+    from svll.modeling import freeze_vision_encoder, load_model_and_processor
     from svll.modeling.collate import SFTCollator
     from svll.modeling.logprobs import find_vl_model
     from svll.trainers import sft
@@ -128,7 +128,7 @@ def build_svll(cfg: Any, loaded: tuple[Any, Any] | None = None) -> Any:
     # The training set encoded once, as run_sft does by default (train.pre_encode); timed apart.
     start = time.perf_counter()
     dataset, _ = sft.training_dataset(encoder, steps, cfg.train.pre_encode, progress=False,
-                                      positions=find_vl_model(model).get_rope_index, tower=vision_tower(model))
+                                      positions=find_vl_model(model).get_rope_index, tower=sft.frozen_tower(model, args))
     ENCODE_SECONDS.append(time.perf_counter() - start)
     return sft.SFTTrainer(
         model=model,

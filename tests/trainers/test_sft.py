@@ -11,7 +11,7 @@ from svll.config import load_config, load_saved_config
 from svll.errors import ConfigError
 from svll.modeling import apply_freeze, freeze_vision_encoder, load_model_and_processor
 from svll.modeling.collate import SFTCollator, StepEncoder
-from svll.trainers.sft import optimizer_groups, run_sft
+from svll.trainers.sft import frozen_tower, optimizer_groups, run_sft
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -218,3 +218,14 @@ def test_resume_from_the_last_steps_checkpoint_trains_no_step_more(tiny_model_di
     assert a.keys() == b.keys()
     for k in a:
         assert torch.equal(a[k], b[k]), k
+
+
+def test_the_frozen_tower_is_cached_on_the_training_device_and_not_under_sharding(tiny, tmp_path, monkeypatch):
+    from svll.trainers.args import to_training_arguments
+
+    model, _ = tiny
+    args = to_training_arguments(_cfg("stage2", "unused", tmp_path / "out"))
+    visual = frozen_tower(model, args)
+    assert visual is model.model.visual and next(visual.parameters()).device == args.device
+    monkeypatch.setenv("ACCELERATE_USE_FSDP", "true")  # accelerate launch with an FSDP config
+    assert frozen_tower(model, args) is None

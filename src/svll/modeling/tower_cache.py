@@ -34,10 +34,12 @@ def encoder_features(visual: nn.Module, pixel_values: torch.Tensor, grid_thw: to
         grid_thw: ``[N, 3]`` their grids.
 
     Returns:
-        ``[P, hidden]`` in the tower's window order (what its merger reads), on the CPU.
+        ``[P, hidden]`` in the tower's window order (what its merger reads), on the CPU (computed on the
+        tower's device).
     """
+    weight = next(visual.parameters())
     with torch.no_grad():
-        out = visual(pixel_values.to(dtype=next(visual.parameters()).dtype), grid_thw=grid_thw)
+        out = visual(pixel_values.to(device=weight.device, dtype=weight.dtype), grid_thw=grid_thw.to(weight.device))
     return out.last_hidden_state.detach().cpu()
 
 

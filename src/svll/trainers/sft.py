@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import random
 import time
 from dataclasses import dataclass
@@ -168,6 +169,22 @@ PRE_ENCODE_AUTO_MAX_BYTES = 4 << 30
 """``train.pre_encode: auto`` encodes the training set up front when it is estimated to take at most this."""
 
 
+def frozen_tower(model: nn.Module, args: Any) -> nn.Module | None:
+    """The frozen vision tower whose outputs the encoded steps keep, moved to the device training will use
+    (it runs over every training image once, before the Trainer places the model, so on the accelerator
+    where there is one: where the Trainer puts the whole model anyway).
+
+    Returns:
+        the tower, or ``None`` under DeepSpeed or FSDP, which place and shard the model themselves (the
+        encoded steps keep their pixels there).
+    """
+    flags = ("ACCELERATE_USE_FSDP", "ACCELERATE_USE_DEEPSPEED")
+    if args.deepspeed or args.fsdp or any(os.environ.get(f, "").lower() in ("1", "true") for f in flags):
+        return None
+    visual = vision_tower(model)
+    return visual.to(args.device)
+
+
 def training_dataset(
     encoder: StepEncoder, steps: list[Step], pre_encode: bool | str, *, draws: int | None = None, progress: bool = True,
     positions: PositionFn | None = None, tower: nn.Module | None = None,
@@ -277,7 +294,7 @@ def run_sft(cfg: SFTStageConfig, *, progress: bool = True) -> SFTResult:
              else math.ceil(t.epochs * len(train_steps)))
     train_dataset, encoded_info = training_dataset(
         encoder, train_steps, t.pre_encode, draws=draws, progress=progress,
-        positions=find_vl_model(model).get_rope_index, tower=vision_tower(model) if cfg.freeze.vision_encoder else None)
+        positions=find_vl_model(model).get_rope_index, tower=frozen_tower(model, args) if cfg.freeze.vision_encoder else None)
     progress_cbs = progress_callbacks(args, progress)
     trainer = SFTTrainer(
         model=model,
