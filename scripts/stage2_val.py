@@ -8,6 +8,7 @@ steps (docs/results.md, 2026-12-18). Any ``KEY=VALUE`` is a stage override for t
 
     PYTHONPATH=src python scripts/stage2_val.py --episodes 3000 --steps 10000 --out /tmp/s2val/n3000
     PYTHONPATH=src python scripts/stage2_val.py --episodes 1000 --steps 10000 --out /tmp/s2val/n1000 train.learning_rate=3e-3
+    PYTHONPATH=src python scripts/stage2_val.py --episodes 1000 --steps 14000 --mistake-rate 0.1 --out /tmp/s2val/m01
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=1000, help="train-split episodes (seeds 0..N-1)")
     p.add_argument("--steps", type=int, default=10000, help="optimizer steps")
+    p.add_argument("--mistake-rate", type=float, default=0.0,
+                   help="recovery demonstrations in the training episodes (data.mistake_rate; 0: none)")
     p.add_argument("--val-episodes", type=int, default=200, help="val-split tasks to evaluate on (seeds 0..)")
     p.add_argument("--out", required=True, type=Path, help="work directory (data, base, model, val results)")
     p.add_argument("overrides", nargs="*", help="stage overrides, e.g. train.learning_rate=3e-3")
@@ -45,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
 
     a.out.mkdir(parents=True, exist_ok=True)
     data = generate_dataset(a.out / "data", episodes=a.episodes, seed=0, split="train", image_size=112,
-                            perturb_rate=0.1, progress=False)
+                            perturb_rate=0.1, mistake_rate=a.mistake_rate, progress=False)
     val = generate_dataset(a.out / "val", episodes=a.val_episodes, seed=0, split="val", image_size=112,
                            perturb_rate=0.1, progress=False)
     base = Path(save_tiny_model(a.out / "base", size="xs", seed=0))
@@ -59,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
                     "--tasks", str(a.out / "val" / "tasks.jsonl"), "--episodes", str(a.val_episodes),
                     "--batch-size", "16", "--out", str(results), "--no-progress"], check=True)
     metrics = json.loads(results.read_text(encoding="utf-8"))["metrics"]
-    print(json.dumps({"episodes": a.episodes, "train_steps": data.n_steps, "val_tasks": val.n_episodes,
+    print(json.dumps({"episodes": a.episodes, "mistake_rate": a.mistake_rate, "train_steps": data.n_steps, "val_tasks": val.n_episodes,
                       "steps": a.steps, "train_seconds": round(seconds, 1), "heldout": report.get("eval"),
                       "val": {k: v.get("value", v) if isinstance(v, dict) else v for k, v in metrics.items()},
                       "overrides": a.overrides}))

@@ -10,14 +10,21 @@ import torch
 
 from svll.modeling import build_tiny_model, load_model_and_processor
 from svll.modeling.collate import StepEncoder, pad_batch
-from svll.modeling.fastpath import FAST_PATH_ATTR, apply_fast_paths
+from svll.modeling.fastpath import (
+    FAST_PATH_ATTR,
+    VISION_INDEX_CACHE_SIZE,
+    apply_fast_paths,
+    patch_embed_forward,
+    vision_indices,
+)
 
 
 @pytest.fixture(scope="module")
 def pair():
     model, processor = build_tiny_model("xs", seed=0)
     fast = copy.deepcopy(model)
-    assert apply_fast_paths(fast) == ["Qwen2_5_VLVisionAttention", "Qwen2_5_VisionPatchEmbed"]
+    assert apply_fast_paths(fast) == [
+        "Qwen2_5_VLVisionAttention", "Qwen2_5_VisionPatchEmbed", "Qwen2_5_VisionTransformerPretrainedModel"]
     return model, fast, processor
 
 
@@ -81,3 +88,45 @@ def test_a_deep_copy_falls_back_to_its_own_weights(pair):
         own = type(attn).forward(attn, x, cu_seqlens=cu, position_embeddings=(cos, sin))
         original = fast.model.visual.blocks[0].attn(x, cu_seqlens=cu, position_embeddings=(cos, sin))
     assert torch.equal(got, own) and not torch.allclose(got, original)
+
+
+def test_still_patches_take_the_folded_product_and_video_patches_the_full_one(pair):
+    """A still image's patches repeat each frame over time: the folded product (one slice, the filters' temporal
+    sum) equals the Conv3d's output and weight gradient; patches whose slices differ keep the full product."""
+    model, _, _ = pair
+    embed = model.model.visual.patch_embed
+    conv = embed.proj
+    c, t, p = conv.in_channels, conv.kernel_size[0], conv.kernel_size[1]
+    frame = torch.randn(6, c, 1, p, p)
+    for x in (frame.expand(6, c, t, p, p).reshape(6, -1), torch.randn(6, c * t * p * p)):  # still, then video
+        grads = []
+        for fn in (lambda h: conv(h.view(-1, c, t, p, p)).view(h.shape[0], -1), lambda h: patch_embed_forward(embed, h)):
+            conv.zero_grad()
+            out = fn(x)
+            (out * torch.arange(out.numel()).view_as(out)).sum().backward()
+            grads.append((out.detach(), conv.weight.grad.clone()))
+        (a, ga), (b, gb) = grads
+        assert torch.allclose(a, b, atol=1e-5) and torch.allclose(ga, gb, atol=1e-4, rtol=1e-5)
+
+
+def test_vision_indices_are_kept_per_grid_and_equal_the_stock_ones(pair):
+    model, fast, _ = pair
+    tower, fast_tower = model.model.visual, fast.model.visual
+    fast_tower.__dict__.pop("_svll_vision_indices", None)
+    grid = torch.tensor([[1, 8, 8], [1, 8, 8]])
+    x = torch.randn(int(grid.prod(-1).sum()), 3 * 2 * 14 * 14)
+    with torch.no_grad():
+        for _ in range(2):  # computed, then read from the cache
+            a = tower(x, grid_thw=grid).pooler_output
+            b = fast_tower(x, grid_thw=grid).pooler_output
+            assert torch.allclose(a, b, atol=1e-5)
+    cache = fast_tower.__dict__["_svll_vision_indices"]
+    assert len(cache) == 1
+    (entry,) = cache.values()
+    assert sorted(entry) == ["cu_seqlens", "cu_window_seqlens", "position_ids", "window_index"]
+    assert torch.equal(entry["window_index"], vision_indices(tower, grid)["window_index"])
+    with torch.no_grad():
+        for n in range(1, VISION_INDEX_CACHE_SIZE + 3):  # more layouts than the bound: the oldest go
+            g = torch.tensor([[1, 4, 4]] * n)
+            fast_tower(torch.randn(16 * n, x.shape[1]), grid_thw=g)
+    assert len(cache) == VISION_INDEX_CACHE_SIZE

@@ -229,3 +229,32 @@ def test_the_frozen_tower_is_cached_on_the_training_device_and_not_under_shardin
     assert visual is model.model.visual and next(visual.parameters()).device == args.device
     monkeypatch.setenv("ACCELERATE_USE_FSDP", "true")  # accelerate launch with an FSDP config
     assert frozen_tower(model, args) is None
+
+
+def test_the_flop_count_takes_the_parameters_once_and_gives_the_stock_number():
+    from transformers import Trainer
+
+    from svll.trainers.common import CountOnceFlopsMixin
+
+    class Model:
+        main_input_name = "input_ids"
+        calls = 0
+
+        def num_parameters(self, exclude_embeddings: bool = False) -> int:
+            Model.calls += 1
+            return 1000 if exclude_embeddings else 5000
+
+    class Counting(CountOnceFlopsMixin):
+        def __init__(self, model):
+            self.model = model
+
+    counting = Counting(Model())
+    batch = {"input_ids": torch.zeros(4, 25, dtype=torch.long)}
+    stock = Trainer.floating_point_ops(counting, batch)  # the unbound stock method on the same model
+    assert stock == 6 * 100 * 1000
+    Model.calls = 0
+    assert [counting.floating_point_ops(batch) for _ in range(3)] == [stock] * 3
+    assert Model.calls == 1
+    counting.model = Model()  # another model (e.g. swapped for a wrapped one): counted again
+    counting.floating_point_ops(batch)
+    assert Model.calls == 2 and counting.floating_point_ops({"pixel_values": torch.zeros(1)}) == 0

@@ -1,4 +1,4 @@
-"""Faster forwards, with the same arithmetic, for two Qwen2.5-VL vision modules that are slow in small batches.
+"""Faster forwards, with the same arithmetic, for Qwen2.5-VL vision modules that are slow in small batches.
 
 transformers computes them in ways that cost much more than the arithmetic they do:
 
@@ -12,6 +12,14 @@ transformers computes them in ways that cost much more than the arithmetic they 
   kernel on each piece. When all pieces are the same length (every frame the same size, as in svll's data),
   the pieces are one batch: one call on ``[n, heads, L, head_dim]`` gives the same outputs. Pieces of
   different lengths keep transformers' loop; so do ``eager`` and flash attention (``cu_seqlens`` natively).
+- **A still image's patches** repeat each frame ``temporal_patch_size`` times (the processor's layout for
+  video), so the ``T`` temporal slices of every filter act on the same pixels: the patch embedding takes one
+  product with the slices' sum, ``[N, C·P·P] @ [C·P·P, D]`` (half the arithmetic and half the weight
+  gradient's at ``T = 2``), after checking that the slices are equal (video patches keep the full product).
+- **The vision tower's indices** (rotary position ids, the attention's ``cu_seqlens``, the window order and
+  the windows' ``cu_seqlens``) are functions of ``grid_thw`` alone, rebuilt by Python loops over the images on
+  every forward. They are kept per ``grid_thw`` (a bounded cache on the tower) and handed to the stock
+  forward, which takes them precomputed.
 
 :func:`apply_fast_paths` swaps the forwards of a loaded model's modules in place (instance attributes: the
 classes, the weights and ``save_pretrained`` are untouched); :func:`svll.modeling.load_model_and_processor`
@@ -22,6 +30,7 @@ applies it to every model it loads. Outputs equal the stock forwards' to float r
 from __future__ import annotations
 
 import types
+from collections import OrderedDict
 from typing import Any
 
 import torch
@@ -52,11 +61,57 @@ def patch_embed_forward(self: Any, hidden_states: torch.Tensor) -> torch.Tensor:
         hidden_states: ``[N, C·T·P·P]`` flattened patches (the processor's ``pixel_values``).
 
     Returns:
-        ``[N, embed_dim]``, as the stock ``Conv3d`` gives (its kernel equals its stride).
+        ``[N, embed_dim]``, as the stock ``Conv3d`` gives (its kernel equals its stride). Where every patch's
+        ``T`` temporal slices are equal (still images), the product is taken once with the sum of the filters'
+        temporal slices: the same sum of products, ``1/T`` of the arithmetic.
     """
     weight = self.proj.weight  # [D, C, T, P, P]
-    flat = weight.view(weight.shape[0], -1)
-    return F.linear(hidden_states.to(dtype=weight.dtype).reshape(-1, flat.shape[1]), flat, self.proj.bias)
+    d, c, t = weight.shape[:3]
+    x = hidden_states.to(dtype=weight.dtype).reshape(hidden_states.shape[0], c, t, -1)  # [N, C, T, P·P]
+    if t > 1 and bool((x == x[:, :, :1]).all()):
+        folded = weight.sum(dim=2).reshape(d, -1)  # [D, C·P·P]
+        return F.linear(x[:, :, 0].reshape(x.shape[0], -1), folded, self.proj.bias)
+    return F.linear(x.reshape(x.shape[0], -1), weight.view(d, -1), self.proj.bias)
+
+
+VISION_INDEX_CACHE_SIZE = 64
+"""Distinct ``grid_thw`` a vision tower keeps the indices of (least recently used dropped first): a batch's
+images come in few layouts (svll's frames are one size, so one per image count)."""
+
+_PRECOMPUTED = ("position_ids", "cu_seqlens", "window_index", "cu_window_seqlens")
+
+
+def vision_indices(tower: Any, grid_thw: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The indices ``Qwen2_5_VisionTransformerPretrainedModel.forward`` derives from ``grid_thw [n, 3]``, computed
+    by transformers' own functions, under the names that forward takes them precomputed by."""
+    from transformers.vision_utils import get_vision_attention_seqlens, get_vision_position_ids, get_vision_window_index
+
+    cu_seqlens, _ = get_vision_attention_seqlens(grid_thw, tower.config)
+    window_index, cu_window_seqlens = get_vision_window_index(
+        grid_thw, spatial_merge_size=tower.spatial_merge_size, window_size=tower.window_size,
+        patch_size=tower.patch_size)
+    return {"position_ids": get_vision_position_ids(grid_thw, tower.spatial_merge_size), "cu_seqlens": cu_seqlens,
+            "window_index": window_index, "cu_window_seqlens": cu_window_seqlens}
+
+
+def vision_tower_forward(self: Any, hidden_states: torch.Tensor, grid_thw: torch.Tensor, **kwargs: Any) -> Any:
+    """``Qwen2_5_VisionTransformerPretrainedModel.forward`` with its ``grid_thw``-derived indices from a cache.
+
+    ``hidden_states [N, C·T·P·P]``, ``grid_thw [n, 3]`` → the stock output. Indices the caller passes itself win
+    (the stock forward then computes the rest).
+    """
+    if any(k in kwargs for k in _PRECOMPUTED):
+        return type(self).forward(self, hidden_states, grid_thw, **kwargs)
+    cache = self.__dict__.setdefault("_svll_vision_indices", OrderedDict())
+    key = (str(grid_thw.device), tuple(grid_thw.flatten().tolist()))
+    indices = cache.get(key)
+    if indices is None:
+        indices = cache[key] = vision_indices(self, grid_thw)
+        while len(cache) > VISION_INDEX_CACHE_SIZE:
+            cache.popitem(last=False)
+    else:
+        cache.move_to_end(key)
+    return type(self).forward(self, hidden_states, grid_thw, **indices, **kwargs)
 
 
 def _equal_pieces(cu_seqlens: torch.Tensor, total: int) -> int | None:
@@ -95,8 +150,8 @@ def vision_attention_forward(self: Any, hidden_states: torch.Tensor, cu_seqlens:
 
 
 def apply_fast_paths(model: nn.Module) -> list[str]:
-    """Swap in the faster forwards (module docstring) on every Qwen2.5-VL patch embedding and vision attention
-    of ``model``; other models are left as they are.
+    """Swap in the faster forwards (module docstring) on every Qwen2.5-VL patch embedding, vision attention and
+    vision tower of ``model``; other models are left as they are.
 
     Returns:
         the class names of the modules changed, one entry per kind (empty when none).
@@ -110,6 +165,9 @@ def apply_fast_paths(model: nn.Module) -> list[str]:
             module.forward = types.MethodType(patch_embed_forward, module)
         elif name == "Qwen2_5_VLVisionAttention" and hasattr(module, "qkv") and hasattr(module, "scaling"):
             module.forward = types.MethodType(vision_attention_forward, module)
+        elif name == "Qwen2_5_VisionTransformerPretrainedModel" and all(
+                hasattr(module, a) for a in ("spatial_merge_size", "window_size", "patch_size")):
+            module.forward = types.MethodType(vision_tower_forward, module)
         else:
             continue
         setattr(module, FAST_PATH_ATTR, True)

@@ -117,6 +117,27 @@ class ResumeFullWeightsMixin:
         del loaded
 
 
+class CountOnceFlopsMixin:
+    """A ``Trainer`` mixin whose per-step FLOP estimate counts the model's parameters once, not on every step.
+
+    ``Trainer.floating_point_ops`` (the ``total_flos`` in the trainer state) is ``6 x tokens x parameters`` and
+    calls ``model.num_parameters(exclude_embeddings=True)``, which walks every module and parameter, on each
+    step: ~1 ms of a tiny model's ~45 ms CPU step. The count does not change while training, so it is taken
+    on the first step and kept; the estimate is the same number.
+    """
+
+    _flops_parameters: tuple[int, int] | None = None  # (id of the model counted, its parameter count)
+
+    def floating_point_ops(self, inputs: dict[str, Any]) -> int:
+        model = self.model  # type: ignore[attr-defined]
+        main_input = getattr(model, "main_input_name", "input_ids")
+        if main_input not in inputs or not hasattr(model, "num_parameters"):
+            return 0
+        if self._flops_parameters is None or self._flops_parameters[0] != id(model):
+            self._flops_parameters = (id(model), model.num_parameters(exclude_embeddings=True))
+        return 6 * inputs[main_input].numel() * self._flops_parameters[1]
+
+
 class ResumeAtEndMixin:
     """A ``Trainer`` mixin for a resume from the checkpoint of the very last step: it restores that
     checkpoint and trains nothing.

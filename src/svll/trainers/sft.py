@@ -44,6 +44,7 @@ from svll.modeling.logprobs import find_vl_model
 from svll.modeling.tower_cache import features_to_encoder_outputs
 from svll.trainers.args import to_training_arguments
 from svll.trainers.common import (
+    CountOnceFlopsMixin,
     ResumeAtEndMixin,
     ResumeFullWeightsMixin,
     StopOnNonFiniteLoss,
@@ -56,9 +57,10 @@ from svll.trainers.common import (
 )
 
 
-class SFTTrainer(ResumeAtEndMixin, ResumeFullWeightsMixin, Trainer):
-    """``transformers.Trainer`` with a token mean over the global batch, and a resume that restores the
-    full weights and trains no step past ``max_steps`` (see the mixins).
+class SFTTrainer(CountOnceFlopsMixin, ResumeAtEndMixin, ResumeFullWeightsMixin, Trainer):
+    """``transformers.Trainer`` with a token mean over the global batch, a resume that restores the full
+    weights and trains no step past ``max_steps``, and a FLOP count that counts the parameters once (see the
+    mixins).
 
     Qwen2.5-VL declares ``accepts_loss_kwargs = False``, so the stock Trainer takes each micro-batch's own
     token mean: under gradient accumulation or several ranks, micro-batches with fewer target tokens weigh
