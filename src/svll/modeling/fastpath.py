@@ -84,7 +84,11 @@ _PRECOMPUTED = ("position_ids", "cu_seqlens", "window_index", "cu_window_seqlens
 def vision_indices(tower: Any, grid_thw: torch.Tensor) -> dict[str, torch.Tensor]:
     """The indices ``Qwen2_5_VisionTransformerPretrainedModel.forward`` derives from ``grid_thw [n, 3]``, computed
     by transformers' own functions, under the names that forward takes them precomputed by."""
-    from transformers.vision_utils import get_vision_attention_seqlens, get_vision_position_ids, get_vision_window_index
+    from transformers.vision_utils import (
+        get_vision_attention_seqlens,
+        get_vision_position_ids,
+        get_vision_window_index,
+    )
 
     cu_seqlens, _ = get_vision_attention_seqlens(grid_thw, tower.config)
     window_index, cu_window_seqlens = get_vision_window_index(
