@@ -4,12 +4,14 @@
 # evaluated closed-loop on the same held-out test-split tasks. Aimed at under 20 minutes on 2 CPU cores.
 # Tuned on val-split tasks, never on the test split: batch 8 learnt more per second than 4 or 16, the
 # xs model more per step than wider or deeper ones, a short system text halves the prompt, and a
-# from-scratch vision encoder trains (freeze.vision_encoder: false), and more steps keep helping (the
-# Direct Stage 2 recipe: 0.59 -> 0.67 next-action accuracy from 4,000 to 8,000 steps; on the encoded
-# path 0.52 -> 0.62 from 3,500 to 7,000, 0.69 at 14,000; val SR 28.5% at 10,000, 35% at 14,000, 28.5% at
-# 18,000), so Stage 2 gets most of the 20 minutes: Stage 1 1,500 steps, Stage 2 and Direct Stage 2 14,000
-# each, side by side on the two cores (until 2026-12-16: 3,500 each, one after the other; until
-# 2026-12-18: 7,000, before svll's faster vision forwards, model.fast_path; until 2026-12-21: 10,000).
+# from-scratch vision encoder trains (freeze.vision_encoder: false), and more steps helped up to ~10,000
+# (the Direct Stage 2 recipe: 0.59 -> 0.67 next-action accuracy from 4,000 to 8,000 steps; on the encoded
+# path 0.52 -> 0.62 from 3,500 to 7,000; past 10,000 no longer clearly: val SR 28.5% at 10,000, 23.5% and
+# 35% at 14,000 over two data orders, 28.5% at 18,000, and single runs differ by +-6 points), so Stage 2
+# gets most of the 20 minutes: Stage 1 1,500 steps, Stage 2 and Direct Stage 2 10,000 each, side by side on
+# the two cores (until 2026-12-16: 3,500 each, one after the other; until 2026-12-18: 7,000, before svll's
+# faster vision forwards, model.fast_path). At 14,000 the demo would pass 20 minutes on a slower day
+# (2026-12-21: the two ran at 16-19 steps/s each, not 23.5; that run was stopped at 13%).
 # 1,000 episodes: 600 or 2,000 gave 21-21.5% val SR at 14,000 steps (docs/results.md, 2026-12-21).
 # Measured: README "Headline results" and docs/results.md.
 # Stages 1-2 encode their training steps once before the first step (train.pre_encode, auto: ~0.3 GB here),
@@ -42,7 +44,7 @@ stage2:
     freeze: {vision_encoder: false}
     prompt: {system: "Next action."}
     data: {eval_fraction: 0.05}
-    train: {max_steps: 14000, batch_size: 8, learning_rate: 2.0e-3, warmup_ratio: 0.05, lr_scheduler: cosine,
+    train: {max_steps: 10000, batch_size: 8, learning_rate: 2.0e-3, warmup_ratio: 0.05, lr_scheduler: cosine,
             logging_steps: 100, save_steps: 1000, save_total_limit: 1, dataloader_workers: 0}
 direct_stage2:
   overrides: {}            # the ablation differs from Stage 2 only in starting from the base
