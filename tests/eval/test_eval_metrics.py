@@ -260,3 +260,42 @@ def test_premature_termination_rate():
     rate = premature_termination_rate([early, late, won])
     assert (rate.value, rate.n, rate.unit) == (pytest.approx(1 / 3), 3, "episodes")
     assert summarize([early, late, won])["premature_termination"]["value"] == pytest.approx(1 / 3)
+
+
+def test_episode_endings_split_premature_ends_by_the_action_before():
+    from svll.eval.metrics import ENDINGS, episode_endings
+    from svll.eval.report import render_markdown
+
+    def ended(actions, executable, *, success=False, end_reason="task_completed"):
+        return _ep("search", actions, executable, [None] * len(actions), success=success, expert=2,
+                   end_reason=end_reason)
+
+    eps = [
+        ended(["TaskCompleted()"], [True]),                                         # first action
+        ended(["Navigate(A)", "TaskCompleted()"], [False, True]),                   # after a rejected one
+        ended(["Navigate(A)", "Pick(X)", "TaskCompleted()"], [True, False, True]),  # after a rejected one
+        ended(["Navigate(A)", "TaskCompleted()"], [True, True]),                    # after an accepted one
+        ended(["Navigate(A)", "TaskCompleted()"], [True, True], success=True),
+        ended(["Navigate(A)"] * 3, [False] * 3, end_reason="step_limit"),
+        ended(["Navigate(A)"] * 4, [False] * 4, end_reason="repeated_action"),
+    ]
+    counts = episode_endings(eps)
+    assert list(counts) == list(ENDINGS)
+    assert counts == {"success": 1, "premature_first_action": 1, "premature_after_rejected": 2,
+                      "premature_after_accepted": 1, "step_limit": 1, "loop": 0, "repeated_action": 1,
+                      "no_progress": 0}
+    assert sum(counts.values()) == len(eps)
+    doc = build_results(eps, policy="p", env="sim", seed=0)
+    assert doc["endings"] == counts
+    text = render_markdown([doc])
+    assert "## How the episodes ended" in text
+    assert "| p | 7 | 1 | 1 | 2 | 1 | 1 | 1 |" in text  # the loop and no-progress columns are all zero: left out
+
+
+def test_the_report_counts_endings_from_the_episodes_of_a_file_that_predates_them():
+    from svll.eval.report import render_markdown
+
+    eps = [_ep("search", ["Navigate(A)", "TaskCompleted()"], [False, True], [None, None], success=False, expert=2)]
+    doc = build_results(eps, policy="old", env="sim", seed=0)
+    del doc["endings"]
+    assert "| old | 1 | 0 | 1 |" in render_markdown([doc])  # success 0, after a rejected action 1

@@ -34,6 +34,10 @@ with its 95% percentile interval and a two-sided p-value.
 **Premature termination** (``premature_termination``, svll's, not the paper's): the share of episodes whose
 last action is ``TaskCompleted()`` while the goal does not hold (Wilson interval).
 
+**How the episodes ended** (``endings``, svll's, :func:`episode_endings`): counts of successes, of premature
+ends by what came just before the ``TaskCompleted()`` (nothing, an action the environment rejected, an
+accepted one), and of every other end reason: where a failing policy goes wrong.
+
 **Embodied-Reasoner's success** (``er_success``, for comparison with ER's "success"): ER's own
 ``metric()`` of the episode (:mod:`svll.eval.er_metric`) wherever the episode carries ``er_metrics``,
 which the runner records for every episode under both protocols. Only an episode without them (a
@@ -55,12 +59,13 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from svll.eval.episode_result import EpisodeResult
+from svll.eval.episode_result import END_REASONS, EpisodeResult
 from svll.eval.violations import VIOLATION_TYPES
 
 __all__ = [
     "CATEGORY_ORDER",
     "DEFAULT_LOOP_K",
+    "ENDINGS",
     "METRICS",
     "Estimate",
     "bootstrap_mean_interval",
@@ -70,6 +75,7 @@ __all__ = [
     "er_key_action_success",
     "er_metrics_summary",
     "er_success_rate",
+    "episode_endings",
     "key_actions_from_expert",
     "loop_rate",
     "ordered_categories",
@@ -394,6 +400,35 @@ def paired_comparison(
     }
 
 
+ENDINGS: tuple[str, ...] = (
+    "success", "premature_first_action", "premature_after_rejected", "premature_after_accepted",
+    *(r for r in END_REASONS if r != "task_completed"),
+)
+"""The keys of :func:`episode_endings`, in the report's order."""
+
+
+def episode_endings(episodes: Sequence[EpisodeResult]) -> dict[str, int]:
+    """How many episodes ended each way (every key of :data:`ENDINGS`, zeros included).
+
+    ``success``: SR's successes. ``premature_*``: the last action is ``TaskCompleted()`` and the goal does not
+    hold (:func:`premature_termination_rate`'s episodes), split by the action before it: none (the first
+    action), one the environment rejected (not executable), an accepted one. Every other episode counts under
+    its ``end_reason`` (the step limit, a detected loop, Embodied-Reasoner's protocol ends).
+    """
+    counts = Counter({k: 0 for k in ENDINGS})
+    for e in episodes:
+        if e.success:
+            counts["success"] += 1
+        elif e.actions and e.actions[-1] == _TERMINATE and not e.goal_satisfied:
+            if len(e.actions) == 1:
+                counts["premature_first_action"] += 1
+            else:
+                counts["premature_after_rejected" if not e.executable[-2] else "premature_after_accepted"] += 1
+        else:
+            counts[e.end_reason] += 1
+    return {k: counts[k] for k in (*ENDINGS, *sorted(set(counts) - set(ENDINGS)))}
+
+
 def violation_counts(episodes: Sequence[EpisodeResult]) -> dict[str, int]:
     """How many actions committed each violation type (every type present, zeros included)."""
     counts = Counter(v for e in episodes for v in e.violations if v is not None)
@@ -410,6 +445,7 @@ def _block(episodes: Sequence[EpisodeResult], paper_metrics: bool = True) -> dic
         "metrics": {name: fn(episodes).to_dict() for name, fn in METRICS.items()} if paper_metrics else {},
         "er_success": er_success_rate(episodes).to_dict(),
         **({"premature_termination": premature_termination_rate(episodes).to_dict()} if paper_metrics else {}),
+        **({"endings": episode_endings(episodes)} if paper_metrics else {}),
         "violations": violation_counts(episodes) if paper_metrics else {},
         **({"er_metrics": er} if (er := er_metrics_summary(episodes)) is not None else {}),
     }

@@ -16,7 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from svll.atomic import atomic_open, atomic_write_text
-from svll.eval.metrics import METRICS, ordered_categories
+from svll.eval.episode_result import EpisodeResult
+from svll.eval.metrics import METRICS, episode_endings, ordered_categories
 from svll.eval.results import has_paper_metrics
 from svll.eval.violations import VIOLATION_TYPES
 
@@ -68,6 +69,40 @@ def _er_table(rows: Sequence[tuple[str, dict[str, Any]]]) -> list[str]:
     return lines
 
 
+ENDING_HEADS: dict[str, str] = {
+    "success": "success",
+    "premature_first_action": "TaskCompleted() first",
+    "premature_after_rejected": "TaskCompleted() after a rejected action",
+    "premature_after_accepted": "TaskCompleted() after an accepted action",
+    "step_limit": "step limit",
+    "loop": "loop",
+    "repeated_action": "4th identical action (ER)",
+    "no_progress": "3 calls, no step (ER)",
+}
+
+
+def _endings(run: dict[str, Any]) -> dict[str, int] | None:
+    """A run's ``endings``, counted from its episodes where the file predates them; ``None`` for an imported run."""
+    if run.get("endings"):
+        return dict(run["endings"])
+    if not has_paper_metrics(run) or not run.get("episodes"):
+        return None
+    return episode_endings([EpisodeResult.from_dict(e) for e in run["episodes"]])
+
+
+def _endings_table(rows: Sequence[tuple[str, dict[str, Any]]]) -> list[str]:
+    """Episodes per way of ending (:func:`svll.eval.metrics.episode_endings`); an end no row has is left out."""
+    keys = [k for k in dict.fromkeys(k for _, run in rows for k in run["endings"])
+            if any(run["endings"].get(k, 0) for _, run in rows) or k == "success"]
+    out = ["Episodes by how they ended; a premature end (TaskCompleted() while the goal does not hold) by the "
+           "action before it.", "",
+           "| model | N | " + " | ".join(ENDING_HEADS.get(k, k) for k in keys) + " |",
+           "|---|---:|" + "---:|" * len(keys)]
+    for label, run in rows:
+        out.append(f"| {label} | {run['n_episodes']} | " + " | ".join(str(run["endings"].get(k, 0)) for k in keys) + " |")
+    return out
+
+
 def _imported_note(labels: Sequence[str]) -> str:
     return ("The paper's metrics (SR, SPL, VAR, LR, CVR) and the violations are not available for imported "
             "episodes (read from Embodied-Reasoner's result.json files, which record no world state): "
@@ -107,6 +142,9 @@ def render_markdown(runs: Sequence[dict[str, Any]], *, chart: str | None = None)
         sr = _cell(run["metrics"]["SR"]) if has_paper_metrics(run) else "–"
         out.append(f"| {label} | {run['n_episodes']} | {sr} | {_cell(er) if er else '–'} | "
                    f"{_cell(early) if early else '–'} |")
+    ended = [(label, {**run, "endings": e}) for label, run in zip(labels, runs) if (e := _endings(run))]
+    if ended:
+        out += ["", "## How the episodes ended", ""] + _endings_table(ended)
     if with_er:
         out += ["", "## Embodied-Reasoner's metrics", ""]
         out.append(

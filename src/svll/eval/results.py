@@ -12,6 +12,9 @@ Schema (``"schema": "svll.eval.results/1"``)::
                          "interval": "wilson"},
                   "SPL": {... "interval": "bootstrap"}, "VAR": {... "unit": "actions"}, "LR": {...}, "CVR": {...}},
       "er_success": {"value": ..., "ci95": [...], "n": 100, "unit": "episodes", "interval": "wilson"},
+      "premature_termination": {...},     # svll's: TaskCompleted() while the goal does not hold
+      "endings": {"success": 41, "premature_first_action": 2, "premature_after_rejected": 30,
+                  "premature_after_accepted": 9, "step_limit": 18, "loop": 0, ...},  # metrics.episode_endings
       "er_metrics": {"success": {...}, "efficiency": {...}, "completeness": {...}},  # where episodes carry them
       "violations": {"invalid_navigation": 3, "repetitive_search": 5, "erroneous_navigation": 0,
                      "failure_to_terminate": 2},
@@ -78,6 +81,7 @@ def build_results(
         "metrics": summary["metrics"],
         "er_success": summary["er_success"],
         **({"premature_termination": summary["premature_termination"]} if "premature_termination" in summary else {}),
+        **({"endings": summary["endings"]} if "endings" in summary else {}),
         **({"er_metrics": summary["er_metrics"]} if "er_metrics" in summary else {}),
         "violations": summary["violations"],
         "per_category": summary["per_category"],
