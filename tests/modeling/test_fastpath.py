@@ -15,6 +15,7 @@ from svll.modeling.fastpath import (
     VISION_INDEX_CACHE_SIZE,
     apply_fast_paths,
     patch_embed_forward,
+    still_frames,
     vision_indices,
 )
 
@@ -98,7 +99,10 @@ def test_still_patches_take_the_folded_product_and_video_patches_the_full_one(pa
     conv = embed.proj
     c, t, p = conv.in_channels, conv.kernel_size[0], conv.kernel_size[1]
     frame = torch.randn(6, c, 1, p, p)
-    for x in (frame.expand(6, c, t, p, p).reshape(6, -1), torch.randn(6, c * t * p * p)):  # still, then video
+    still, video = frame.expand(6, c, t, p, p).reshape(6, -1), torch.randn(6, c * t * p * p)
+    assert still_frames(still.view(6, c, t, -1)) is not None  # the folded product runs
+    assert still_frames(video.view(6, c, t, -1)) is None  # the full product runs
+    for x in (still, video):
         grads = []
         for fn in (lambda h: conv(h.view(-1, c, t, p, p)).view(h.shape[0], -1), lambda h: patch_embed_forward(embed, h)):
             conv.zero_grad()

@@ -325,8 +325,12 @@ def violation_rate(episodes: Sequence[EpisodeResult]) -> Estimate:
 def premature_termination_rate(episodes: Sequence[EpisodeResult]) -> Estimate:
     """Episodes ended by ``TaskCompleted()`` while the goal did not hold (svll's extra episode metric, beside
     the paper's five: a premature end is a failure LR, CVR and SR do not tell apart from running out of steps)."""
-    k = sum(bool(e.actions) and e.actions[-1] == _TERMINATE and not e.goal_satisfied for e in episodes)
-    return _proportion(k, len(episodes), "episodes")
+    return _proportion(sum(_premature(e) for e in episodes), len(episodes), "episodes")
+
+
+def _premature(e: EpisodeResult) -> bool:
+    """The episode's last action is ``TaskCompleted()`` and the goal does not hold."""
+    return bool(e.actions) and e.actions[-1] == _TERMINATE and not e.goal_satisfied
 
 
 def er_success_rate(episodes: Sequence[EpisodeResult]) -> Estimate:
@@ -419,7 +423,7 @@ def episode_endings(episodes: Sequence[EpisodeResult]) -> dict[str, int]:
     for e in episodes:
         if e.success:
             counts["success"] += 1
-        elif e.actions and e.actions[-1] == _TERMINATE and not e.goal_satisfied:
+        elif _premature(e):
             if len(e.actions) == 1:
                 counts["premature_first_action"] += 1
             else:

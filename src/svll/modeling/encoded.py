@@ -28,6 +28,7 @@ from torch.utils.data import Dataset
 
 from svll.data.records import Step
 from svll.modeling.collate import EncodedStep, StepEncoder, load_images
+from svll.modeling.fastpath import still_frames
 from svll.modeling.tower_cache import encoder_features
 from svll.progress import progress_bar
 
@@ -67,11 +68,7 @@ def _frames(pixel_values: torch.Tensor, channels: int, temporal: int) -> torch.T
     side = int(round((d // (channels * temporal)) ** 0.5))
     if side * side * channels * temporal != d:
         return None
-    x = pixel_values.view(p, channels, temporal, side, side)
-    frame = x[:, :, 0]
-    if not all(torch.equal(frame, x[:, :, t]) for t in range(1, temporal)):
-        return None
-    return frame
+    return still_frames(pixel_values.view(p, channels, temporal, side, side))
 
 
 def _source_codes(images: Sequence[Image.Image], grids: torch.Tensor, patch: int, merge: int) -> torch.Tensor | None:

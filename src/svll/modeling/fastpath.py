@@ -68,10 +68,20 @@ def patch_embed_forward(self: Any, hidden_states: torch.Tensor) -> torch.Tensor:
     weight = self.proj.weight  # [D, C, T, P, P]
     d, c, t = weight.shape[:3]
     x = hidden_states.to(dtype=weight.dtype).reshape(hidden_states.shape[0], c, t, -1)  # [N, C, T, P·P]
-    if t > 1 and bool((x == x[:, :, :1]).all()):
+    frame = still_frames(x)
+    if frame is not None and t > 1:
         folded = weight.sum(dim=2).reshape(d, -1)  # [D, C·P·P]
-        return F.linear(x[:, :, 0].reshape(x.shape[0], -1), folded, self.proj.bias)
+        return F.linear(frame.reshape(x.shape[0], -1), folded, self.proj.bias)
     return F.linear(x.reshape(x.shape[0], -1), weight.view(d, -1), self.proj.bias)
+
+
+def still_frames(patches: torch.Tensor) -> torch.Tensor | None:
+    """``patches [N, C, T, ...]`` → their frame ``[N, C, ...]`` if all ``T`` temporal copies are equal (a still
+    image, as the processor lays it out), else ``None``."""
+    frame = patches[:, :, 0]
+    if all(torch.equal(frame, patches[:, :, i]) for i in range(1, patches.shape[2])):
+        return frame
+    return None
 
 
 VISION_INDEX_CACHE_SIZE = 64
