@@ -245,6 +245,10 @@ def test_rollouts_follow_the_history_setting(tmp_path: Path) -> None:
     assert at_2["attempted"] and len(at_2["attempted"]) == len(at_2["executed"])
     assert all(len(h) == 2 and h[0] == "Pick(Apple)" for h in at_2["attempted"])
     assert [h[1:] for h in at_2["attempted"]] == at_2["executed"]
+    # the rejected Pick(Apple) is marked in the saved prompt, for a policy trained with prompt.mark_failed
+    assert all(p.prompt.meta["history_failed"] == [0] for p in attempted.pairs if p.prompt.step == 2)
+    assert not any("history_failed" in p.prompt.meta for p in executed.pairs)
+    assert read_pairs(tmp_path / "a" / "pairs.jsonl") == attempted.pairs
     with pytest.raises(ValidationError, match="history_actions"):
         PrefsConfig(history_actions="all")
 

@@ -67,6 +67,7 @@ class Stub:
 
     def act(self, inputs):
         self.batches.append([inp.task for inp in inputs])
+        self.inputs = list(inputs)
         time.sleep(self.delay)
         if any(inp.task == "boom" for inp in inputs):
             raise RuntimeError("the model fell over")
@@ -114,6 +115,23 @@ def test_user_text_round_trips(task, history):
     assert parse_user_text(user_text(step, history="full")) == (task, history)
     assert parse_user_text(user_text(step, history="blocked")) == (task, [])
     assert parse_user_text("find the mug please") == ("find the mug please", [])
+
+
+def test_failed_marks_reach_the_policy_from_both_endpoints(stub_server):
+    server, policy = stub_server
+    step = Step(episode_id="e", step=2, task="Open the Fridge.", images=[Image.new("RGB", (4, 4))],
+                history=["Navigate(Fridge)", "Open(Fridge)"], action="", meta={"history_failed": [0]})
+    text = user_text(step, history="full", mark_failed=True)
+    status, _ = _request(server.url, "POST", "/v1/chat/completions", {"model": "stub", "messages": [
+        {"role": "user", "content": [{"type": "image_url", "image_url": {"url": _png()}}, {"type": "text", "text": text}]}]})
+    assert status == 200
+    (inp,) = policy.inputs
+    assert inp.history == ["Navigate(Fridge)", "Open(Fridge)"] and inp.history_failed == (0,)
+    status, _ = _request(server.url, "POST", "/v1/plan", {"images": [_png()], "task": "Open the Fridge.",
+                                                         "history": ["Navigate(Fridge)", "open fridge (failed)"]})
+    assert status == 200
+    (inp,) = policy.inputs
+    assert inp.history == ["Navigate(Fridge)", "Open(Fridge)"] and inp.history_failed == (1,)
 
 
 def test_images_and_object_sets():

@@ -32,14 +32,14 @@ import math
 import random
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from svll.actions import parse_action_lenient
 from svll.atomic import atomic_open, atomic_write_json
 from svll.config.prefs import PrefsConfig
-from svll.data.records import PreferencePair, Step, write_pairs
+from svll.data.records import PreferencePair, write_pairs
 from svll.envs.base import Env, EnvTask, Oracle
 from svll.errors import SvllError
 from svll.eval.policies.base import Policy, PolicyInput
@@ -126,8 +126,7 @@ class _Collector:
             self.dropped["duplicate"] += 1
             return False
         self.keys.add(key)
-        prompt = Step(episode_id=inp.episode_id, step=inp.step, task=inp.task, images=image_paths,
-                      history=list(inp.history), action="", meta={"violation": violation})
+        prompt = inp.to_step(image_paths, meta={"violation": violation})
         self.pairs.append(PreferencePair(prompt, chosen, rejected, violation, source))
         self.kept[violation] += 1
         return True
@@ -299,8 +298,7 @@ def _score_rejected(policy: Policy, pairs: list[PreferencePair]) -> None:
         return
     from svll.eval.offline import action_logps
 
-    steps = [Step(p.prompt.episode_id, p.prompt.step, p.prompt.task, p.prompt.images, p.prompt.history, p.rejected)
-             for p in pairs]
+    steps = [replace(p.prompt, action=p.rejected) for p in pairs]
     for p, value in zip(pairs, action_logps(model, encoder, steps, batch_size=8)):
         p.policy_logp = value
 

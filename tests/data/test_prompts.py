@@ -55,3 +55,19 @@ def test_system_text_defaults_to_the_built_in_and_can_be_replaced():
     custom = build_messages(step, history="full", system="Next action.")
     assert custom[0] == {"role": "system", "content": [{"type": "text", "text": "Next action."}]}
     assert custom[1:] == build_messages(step, history="full")[1:]
+
+
+def test_mark_failed_marks_the_rejected_history_actions_only_when_asked():
+    step = _step(["Navigate(Fridge)", "Pick(Apple)", "Navigate(CounterTop)"])
+    step.meta["history_failed"] = [1]
+    assert "Previous actions: Navigate(Fridge); Pick(Apple); Navigate(CounterTop)." in user_text(step, history="full")
+    marked = user_text(step, history="full", mark_failed=True)
+    assert "Previous actions: Navigate(Fridge); Pick(Apple) (failed); Navigate(CounterTop)." in marked
+    # the indices are into the whole history: truncation keeps each mark on its action
+    assert "Pick(Apple) (failed); Navigate(CounterTop)." in user_text(step, history="full", max_history=2,
+                                                                      mark_failed=True)
+    assert "Previous actions: Navigate(CounterTop)." in user_text(step, history="full", max_history=1, mark_failed=True)
+    assert "(failed)" not in _all_text(build_messages(step, history="blocked", mark_failed=True))
+    assert "(failed)" in _all_text(build_messages(step, history="full", mark_failed=True))
+    # a step without the key has nothing to mark
+    assert "(failed)" not in user_text(_step(["Pick(Apple)"]), history="full", mark_failed=True)

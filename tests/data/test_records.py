@@ -7,7 +7,15 @@ from pathlib import Path
 
 import pytest
 
-from svll.data.records import PreferencePair, Step, read_pairs, read_steps, write_pairs, write_steps
+from svll.data.records import (
+    PreferencePair,
+    Step,
+    history_failed,
+    read_pairs,
+    read_steps,
+    write_pairs,
+    write_steps,
+)
 from svll.errors import DataError
 
 
@@ -66,6 +74,11 @@ def test_write_is_atomic_and_leaves_no_temp_file(tmp_path: Path) -> None:
         ({"history": [None]}, "history[0]"),
         ({"thought": 1}, "thought"),
         ({"meta": []}, "meta"),
+        ({"meta": {"history_failed": 0}}, "meta.history_failed"),
+        ({"meta": {"history_failed": ["0"]}}, "meta.history_failed[0]"),
+        ({"history": ["Observe()"] * 3, "meta": {"history_failed": [3]}}, "meta.history_failed"),
+        ({"history": ["Observe()"] * 3, "meta": {"history_failed": [1, 1]}}, "meta.history_failed"),
+        ({"history": ["Observe()"] * 3, "meta": {"history_failed": [-1]}}, "meta.history_failed"),
         ({"bogus": 1}, "bogus"),
     ],
 )
@@ -74,6 +87,16 @@ def test_from_dict_names_the_field(tmp_path: Path, patch: dict, field: str) -> N
     with pytest.raises(DataError) as ei:
         Step.from_dict(d)
     assert ei.value.field == field
+
+
+def test_history_failed_round_trips_and_defaults_to_none(tmp_path: Path) -> None:
+    step = _step(tmp_path, 3)
+    assert history_failed(step) == []
+    step.meta["history_failed"] = [0, 2]
+    out = tmp_path / "s.jsonl"
+    write_steps([step], out)
+    (back,) = read_steps(out)
+    assert history_failed(back) == [0, 2] and back == step
 
 
 def test_from_dict_missing_field(tmp_path: Path) -> None:

@@ -18,6 +18,7 @@ from svll.data.records import Step
 from svll.errors import SvllError
 from svll.eval.metrics import summarize
 from svll.eval.policies import ExpertPolicy, PolicyOptions, RandomPolicy, build_policy
+from svll.eval.policies.base import PolicyInput
 from svll.eval.runner import DEFAULT_STEP_LIMITS, run_episodes
 
 
@@ -55,10 +56,19 @@ class _HistoryRecorder(ScriptedPolicy):
     def __init__(self, scripts):
         super().__init__(scripts)
         self.seen: list[list[str]] = []
+        self.failed: list[tuple[int, ...]] = []
 
     def act(self, inputs):
         self.seen.extend(list(inp.history) for inp in inputs)
+        self.failed.extend(inp.history_failed for inp in inputs)
         return super().act(inputs)
+
+
+def attempted_step_marks(recorder: _HistoryRecorder) -> str:
+    """The marked history line of the recorder's last input, as a ``mark_failed`` prompt shows it."""
+    from svll.data.prompts import history_text
+
+    return history_text(recorder.seen[-1], failed=frozenset(recorder.failed[-1]))
 
 
 def test_history_lists_every_attempt_unless_asked_for_the_executed_actions():
@@ -74,6 +84,9 @@ def test_history_lists_every_attempt_unless_asked_for_the_executed_actions():
     [again] = run_episodes(attempted, FakeEnv, [task], progress=False)  # the default
     assert again.actions == ep.actions and again.executable == ep.executable
     assert attempted.seen[-1] == ["Pick(Mug)", "Navigate(CounterTop)", "Pick(Mug)"]  # unparseable: never listed
+    assert attempted.failed == [(), (0,), (0,), (0,), (0,)]  # the rejected Pick(Mug), for prompt.mark_failed
+    assert set(executed.failed) == {()}  # an executed history holds no rejected action
+    assert attempted_step_marks(attempted) == "Pick(Mug) (failed); Navigate(CounterTop); Pick(Mug)"
     with pytest.raises(SvllError, match="history_actions must be one of attempted, executed"):
         run_episodes(executed, FakeEnv, [task], progress=False, history_actions="all")
 
@@ -207,6 +220,12 @@ def test_hf_history_from_the_saved_config(varied_tiny_dir, tmp_path):
     policy = build_policy(f"hf:{ckpt}")
     step = Step("e", 0, "Find the Mug.", [], [], "")
     assert policy.encoder.prompt_text(step).startswith("<|im_start|>system\nAct.<|im_end|>")
+    assert not policy.encoder.mark_failed  # absent from the saved config: off
+    (ckpt / "svll_config.yaml").write_text(yaml.safe_dump({"prompt": {"history": "full", "mark_failed": True}}))
+    policy = build_policy(f"hf:{ckpt}")
+    inp = PolicyInput(images=[], task="Find the Mug.", history=["Navigate(Desk)", "Observe()"], known_objects=(),
+                      history_failed=(0,))
+    assert "Previous actions: Navigate(Desk) (failed); Observe()." in policy.encoder.prompt_text(inp.to_step())
 
 
 def test_hf_loads_a_stage3_adapter_over_its_base(varied_tiny_dir, tmp_path, one_thread):

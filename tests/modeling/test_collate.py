@@ -57,3 +57,16 @@ def test_missing_image_names_the_step(tiny, sample_steps, tmp_path):
     step = replace(sample_steps[0], images=[str(tmp_path / "gone.png")])
     with pytest.raises(DataError, match="images\\[0\\]"):
         StepEncoder(processor, history="full").encode(step)
+
+
+def test_mark_failed_changes_the_prompt_and_the_fingerprint_only_when_on(tiny, sample_steps):
+    import dataclasses
+
+    _, processor = tiny
+    step = next(s for s in sample_steps if s.history)
+    step = dataclasses.replace(step, meta={**step.meta, "history_failed": [0]})
+    plain, marked = StepEncoder(processor, history="full"), StepEncoder(processor, history="full", mark_failed=True)
+    assert "(failed)" not in plain.prompt_text(step)
+    assert f"{step.history[0]} (failed)" in marked.prompt_text(step)
+    assert "mark_failed" not in plain.settings()  # older fingerprints stay valid
+    assert marked.settings() == {**plain.settings(), "mark_failed": True}

@@ -209,6 +209,8 @@ def test_recovery_demonstrations_recover_from_every_kind_of_mistake(category: st
         kinds |= {(s.decision.action.verb, s.result.executed) for s in mistakes}
         assert ep == run_expert(instance, perturb_rate=0.1, mistake_rate=0.3)  # deterministic
     assert ("Navigate", False) in kinds and ("Navigate", True) in kinds  # rejected and accepted slips
+    if category != "search":  # reach: the task's manipulation where it cannot be done yet
+        assert ("Pick", False) in kinds or ("Toggle", False) in kinds, kinds
     clean = run_expert(make_instance(0, category), perturb_rate=0.1)
     assert not any(s.mistake for s in clean.steps)
     with pytest.raises(Exception, match="mistake_rate"):

@@ -196,6 +196,10 @@ def test_recovery_demonstrations_keep_mistakes_in_history_but_never_as_targets(t
     for ep in by_episode.values():
         for prev, nxt in zip(ep, ep[1:]):
             assert nxt.history == [*prev.history, prev.action]  # mistakes included
+        # the rejected ones are listed in every later step's history_failed, for prompt.mark_failed
+        for t, step in enumerate(ep):
+            assert step.meta.get("history_failed", []) == [j for j in range(t) if ep[j].meta.get("executed") is False]
+    assert any(s.meta.get("history_failed") for s in steps)
     for name in ("spatial", "temporal"):
         result = apply_filter(name, steps)
         assert not any(s.meta.get("mistake") for s in result.kept)

@@ -65,6 +65,7 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
     add_field(p, "--temperature", f, type=float)
     add_field(p, "--history", f, choices=["blocked", "full"])
     add_field(p, "--max-history", f, type=int)
+    add_field(p, "--mark-failed", f, action=argparse.BooleanOptionalAction)
     add_field(p, "--free-decoding", f, action="store_true")
     add_field(p, "--blank-images", f, action="store_true")
     add_field(p, "--max-new-tokens", f, type=int)

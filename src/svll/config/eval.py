@@ -128,6 +128,10 @@ class EvalConfig(EvalLoopConfig):
         None, description="Prompt history channel (null: the checkpoint's saved config, else full)."
     )
     max_history: int | None = Field(None, ge=0, description="Keep only the most recent N actions in the prompt.")
+    mark_failed: bool | None = Field(
+        None, description="Mark the history's rejected actions ' (failed)' in the prompt (null: the checkpoint's "
+        "saved config for hf, else off)."
+    )
     blank_images: bool = Field(False, description="hf: feed a blank frame of the same size (control).")
     max_new_tokens: int | None = Field(None, ge=1, description="Generation budget per step.")
     dtype: Literal["float32", "bfloat16", "float16"] | None = Field(

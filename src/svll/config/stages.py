@@ -69,6 +69,12 @@ class DataSection(Section):
 class PromptSection(Section):
     history: Literal["blocked", "full"] = Field(description="History channel: blocked (absent) or full (listed).")
     max_history: int | None = Field(None, ge=0, description="Keep only the most recent N actions (null: all).")
+    mark_failed: bool = Field(
+        False,
+        description="Mark the history's actions the environment rejected with ' (failed)' (a step's "
+        "meta.history_failed; closed-loop evaluation fills it). Kept in the checkpoint's svll_config.yaml, so "
+        "evaluation and later stages prompt the model the same way.",
+    )
     use_thoughts: bool = Field(False, description="Train on the thought before the action, not the action alone.")
     system: str | None = Field(
         None,
@@ -200,6 +206,9 @@ class Stage3Prompt(Section):
         None, description="History channel; null: the Stage-2 checkpoint's own (from its svll_config.yaml), else full."
     )
     max_history: int | None = Field(None, ge=0, description="Keep only the most recent N actions (null: the model's).")
+    mark_failed: bool | None = Field(
+        None, description="Mark rejected history actions (null: the Stage-2 checkpoint's own, else off)."
+    )
     system: str | None = Field(None, description="System text (null: the Stage-2 checkpoint's own, else svll's built-in).")
 
 

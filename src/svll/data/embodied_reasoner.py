@@ -45,7 +45,10 @@ Conversion rules (see DESIGN.md, section 3):
 - The task is the quoted text after ``Task:`` in the first user turn.
 - An optional ``"step_meta"`` list (the built-in simulator writes one) holds one JSON object per
   step, i.e. per assistant turn that is neither a failed action nor unanswered, in order; each
-  object's keys (e.g. ``decidable_from_frame``, ``category``) are added to that step's ``meta``.
+  object's keys (e.g. ``decidable_from_frame``, ``category``) are added to that step's ``meta``. A step
+  whose object says ``"executed": false`` was rejected yet is in later histories (the simulator's
+  recovery demonstrations under ``mistake_history="attempted"``); those later steps list it in
+  ``meta["history_failed"]`` (:data:`svll.data.records.HISTORY_FAILED`).
 
 The test-task file (``test_809.json``) is a list of task specs, read by
 :func:`read_embodied_reasoner_tasks`.
@@ -72,7 +75,7 @@ from svll.actions import (
     parse_action_lenient,
 )
 from svll.data.images import check_image
-from svll.data.records import Step
+from svll.data.records import HISTORY_FAILED, Step
 from svll.errors import ActionParseError, DataError
 
 __all__ = [
@@ -396,7 +399,23 @@ def convert_record(
     if not steps:
         raise _err("empty episode: no successful assistant turn", "messages")
     _merge_step_meta(rec, steps)
+    _mark_failed(steps)
     return steps, counts
+
+
+def _mark_failed(steps: list[Step]) -> None:
+    """Set each step's ``history_failed``: the earlier steps whose ``step_meta`` says ``executed: false``.
+
+    Only a record whose rejected actions are answered without ``<|feedback|>`` (the simulator's
+    ``attempted`` recovery demonstrations) has such steps; every step's history is the actions of the
+    steps before it, so step ``j``'s action is history index ``j``.
+    """
+    failed: list[int] = []
+    for j, step in enumerate(steps):
+        if failed:
+            step.meta[HISTORY_FAILED] = list(failed)
+        if step.meta.get("executed") is False:
+            failed.append(j)
 
 
 def _episode_id(rec: dict[str, Any], index: int) -> str:

@@ -25,9 +25,11 @@ from svll.errors import DataError
 
 __all__ = [
     "HISTORY_ACTIONS",
+    "HISTORY_FAILED",
     "HistoryActions",
     "PreferencePair",
     "Step",
+    "history_failed",
     "json_line",
     "jsonl_lines",
     "read_pairs",
@@ -37,6 +39,9 @@ __all__ = [
 ]
 
 PAIR_SOURCES: tuple[str, ...] = ("rollout", "counterfactual")
+HISTORY_FAILED = "history_failed"
+"""The :attr:`Step.meta` key listing which of a step's history actions the environment rejected: 0-based
+indices into ``history``, ascending. Only an ``attempted`` history holds rejected actions; absent: none."""
 
 
 def _check(value: Any, kind: type | tuple[type, ...], name: str, what: str) -> Any:
@@ -68,7 +73,7 @@ class Step:
         action: the canonical expert action ``a_t`` (``""`` in a preference-pair prompt).
         thought: the reasoning text that preceded the action in the source data, if any.
         meta: free-form information, e.g. ``source``, ``category``,
-            ``decidable_from_frame`` (bool).
+            ``decidable_from_frame`` (bool), ``history_failed`` (:data:`HISTORY_FAILED`).
     """
 
     episode_id: str
@@ -135,8 +140,27 @@ class Step:
             history=_check_str_list(d["history"], "history"),
             action=_check(d.get("action", ""), str, "action", "a string"),
             thought=thought,
-            meta=dict(_check(d.get("meta", {}), dict, "meta", "an object")),
+            meta=_check_meta(_check(d.get("meta", {}), dict, "meta", "an object"), len(d["history"])),
         )
+
+
+def _check_meta(meta: dict[str, Any], n_history: int) -> dict[str, Any]:
+    """A copy of ``meta``, its :data:`HISTORY_FAILED` checked: ascending indices into a history of ``n_history``."""
+    failed = meta.get(HISTORY_FAILED)
+    if failed is not None:
+        name = f"meta.{HISTORY_FAILED}"
+        _check(failed, list, name, "a list of history indices")
+        for i, index in enumerate(failed):
+            _check(index, int, f"{name}[{i}]", "an integer")
+            if not 0 <= index < n_history or (i and index <= failed[i - 1]):
+                raise DataError(f"must be ascending indices into the {n_history}-action history, got {failed}",
+                                field=name)
+    return dict(meta)
+
+
+def history_failed(step: Step) -> list[int]:
+    """Which of ``step.history``'s actions the environment rejected (:data:`HISTORY_FAILED`; ``[]``: none)."""
+    return list(step.meta.get(HISTORY_FAILED) or [])
 
 
 @dataclass

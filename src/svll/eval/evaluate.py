@@ -38,6 +38,7 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True, pipeline_row: str | None
                                           observe_frames=cfg.observe_frames, extra=_env_extra(cfg)))
     policy = build_policy(cfg.policy, PolicyOptions(
         seed=cfg.seed, temperature=cfg.temperature, history=cfg.history, max_history=cfg.max_history,
+        mark_failed=cfg.mark_failed,
         free_decoding=cfg.free_decoding, blank_images=cfg.blank_images, max_new_tokens=cfg.max_new_tokens,
         device=cfg.device, dtype=cfg.dtype, base_url=cfg.base_url, api_key_env=cfg.api_key_env,
         timeout=cfg.timeout, retries=cfg.retries, concurrency=cfg.concurrency,
@@ -56,6 +57,7 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True, pipeline_row: str | None
         "perturb_rate": cfg.perturb_rate, "labels": cfg.labels,
         "temperature": cfg.temperature, "history": getattr(policy, "history", cfg.history),
         "max_history": getattr(policy, "max_history", cfg.max_history),
+        **({"mark_failed": True} if getattr(policy, "mark_failed", cfg.mark_failed) else {}),  # absent: off
         "constrained_decoding": not cfg.free_decoding, "blank_images": cfg.blank_images, "seconds": round(seconds, 3),
     }
     if pipeline_row is not None:

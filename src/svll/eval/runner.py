@@ -8,8 +8,9 @@ executable, the world unchanged, the episode goes on), classifies the violation,
 environment and records the action, whether it was executed, the violation and the new state key.
 
 The policy's history ``h_t`` lists, by default (``history_actions="attempted"``), every parsed action
-so far, rejected ones too: svll's prompts carry no feedback, and a changing history lets a policy
-move on from a rejected action. ``history_actions="executed"`` lists only the executed actions, the
+so far, rejected ones too: svll's prompts carry no feedback turn, and a changing history lets a policy
+move on from a rejected action. The rejected ones' indices go with it (``PolicyInput.history_failed``),
+so a model trained with ``prompt.mark_failed`` sees them marked ``(failed)``. ``history_actions="executed"`` lists only the executed actions, the
 paper's wording for ``h_t`` and the convention of Embodied-Reasoner's data (an action answered by
 ``<|feedback|>`` is not in the history) and of every training history; a rejected action then leaves
 the policy's input unchanged, so a greedy policy that chose it once chooses it again and stalls.
@@ -116,6 +117,7 @@ class _Live:
     observation: Observation
     oracle: Oracle
     history: list[str] = field(default_factory=list)
+    history_failed: list[int] = field(default_factory=list)  # indices into history of rejected actions
     done: bool = False
     er_keys: list[str] = field(default_factory=list)
     er: ErLoop | None = None  # protocol "er": ER's counters; "paper": None
@@ -179,6 +181,14 @@ def _paper_er_step(live: _Live, action: str | None, executed: bool) -> None:
         live.er_trajectory.append(er_record(name, item, executed, env_legal_objects(live.env)))
 
 
+def _remember(live: _Live, action: str | None, executed: bool, history_actions: str) -> None:
+    """Add a parsed action to the policy's history (a rejected one only when ``attempted``, then marked failed)."""
+    if action is not None and (history_actions == "attempted" or executed):
+        if not executed:
+            live.history_failed.append(len(live.history))
+        live.history.append(action)
+
+
 def _advance(live: _Live, text: str, loop_k: int, stop_on_loop: bool, history_actions: str) -> None:
     """Apply one policy output to a live episode and record the step."""
     env, ep = live.env, live.result
@@ -191,8 +201,7 @@ def _advance(live: _Live, text: str, loop_k: int, stop_on_loop: bool, history_ac
     ep.executable.append(bool(info.executable) and action is not None)
     ep.violations.append(violation)
     ep.state_keys.append(info.state_key)
-    if action is not None and (history_actions == "attempted" or ep.executable[-1]):
-        live.history.append(action)
+    _remember(live, action, ep.executable[-1], history_actions)
     _paper_er_step(live, action, ep.executable[-1])
     if not ep.loop and len(ep.state_keys) > loop_k and window_is_loop(ep.state_keys[-(loop_k + 1) :]):
         ep.loop, ep.loop_step = True, ep.steps
@@ -227,8 +236,7 @@ def _record(live: _Live, text: str, action: str | None, executed: bool, violatio
     ep.executable.append(executed)
     ep.violations.append(violation)
     ep.state_keys.append(state_key)
-    if action is not None and (history_actions == "attempted" or executed):
-        live.history.append(action)
+    _remember(live, action, executed, history_actions)
     if not ep.loop and len(ep.state_keys) > loop_k and window_is_loop(ep.state_keys[-(loop_k + 1) :]):
         ep.loop, ep.loop_step = True, ep.steps
 
@@ -332,7 +340,7 @@ def run_episodes(
                 PolicyInput(
                     images=list(lv.observation.images), task=lv.task.instruction, history=list(lv.history),
                     known_objects=tuple(lv.env.known_objects), episode_id=lv.task.task_id, step=lv.result.steps,
-                    oracle=lv.oracle if policy.uses_oracle else None,
+                    oracle=lv.oracle if policy.uses_oracle else None, history_failed=tuple(lv.history_failed),
                 )
                 for lv in live
             ]

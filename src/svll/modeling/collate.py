@@ -116,6 +116,7 @@ class StepEncoder:
         max_length: longest allowed sequence; a longer step is an error (truncation would cut image
             tokens or the target), never a silent cut.
         system: the system text (``None``: the built-in :data:`svll.data.prompts.SYSTEM_PROMPT`).
+        mark_failed: mark the history's rejected actions (:func:`svll.data.prompts.build_messages`).
     """
 
     processor: Any
@@ -125,11 +126,13 @@ class StepEncoder:
     max_length: int = 4096
     images_kwargs: dict[str, Any] = field(default_factory=dict)
     system: str | None = None
+    mark_failed: bool = False
 
     def prompt_text(self, step: Step) -> str:
         """The chat-formatted prompt, ending with the generation prompt ``<|im_start|>assistant\\n``."""
         messages = build_messages(
-            step, history=self.history, max_history=self.max_history, include_target=False, system=self.system
+            step, history=self.history, max_history=self.max_history, include_target=False, system=self.system,
+            mark_failed=self.mark_failed,
         )
         return self.processor.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
 
@@ -145,6 +148,7 @@ class StepEncoder:
         return {
             "history": self.history,
             "max_history": self.max_history,
+            **({"mark_failed": True} if self.mark_failed else {}),  # absent when off: older fingerprints hold
             "use_thoughts": self.use_thoughts,
             "max_length": self.max_length,
             "images": self.settings_key,

@@ -8,12 +8,15 @@ answers with the next action. Endpoints:
                                "objects"?: [str]}`` -> ``{"action", "executable_format", "raw", "model"}``:
                                ``action`` is canonical (``Navigate(Fridge)``) when the output parses,
                                ``executable_format`` says whether it does (always, under constrained
-                               decoding); history items may be canonical or Embodied-Reasoner text
+                               decoding); history items may be canonical or Embodied-Reasoner text,
+                               one ending in `` (failed)`` is an action the environment rejected (a model
+                               trained with ``prompt.mark_failed`` is shown it marked)
 ``POST /v1/chat/completions``  OpenAI-compatible: the last user message's ``image_url`` parts (data URLs)
                                are the images; its text is read the way svll's ``openai:`` policy writes
                                its prompt (``Task: ...``, ``Previous actions: a; b.``, see
                                :func:`parse_user_text`), so ``svll eval --policy openai:NAME --base-url
-                               http://HOST:PORT/v1`` plays exactly as ``hf:DIR`` in process; text without
+                               http://HOST:PORT/v1`` plays exactly as ``hf:DIR`` in process (with
+                               ``--mark-failed`` for a checkpoint trained with it); text without
                                a ``Task:`` line is the task itself. The reply's content is the action.
 ``GET /health``                ``{"status": "ok", "model", "objects", "queue", "batches", "requests", ...}``
 ``GET /v1/models``             the one model, OpenAI's list format

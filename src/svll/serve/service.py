@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from svll.actions import OBJECT_TYPES, parse_action_lenient
+from svll.data.prompts import FAILED_MARK
 from svll.errors import SvllError
 from svll.serve.batcher import Batcher, BatchSettings
 from svll.serve.requests import HTTPError, ServeLimits, decode_image, parse_user_text
@@ -53,20 +54,24 @@ class PlannerService:
             raise HTTPError(400, f"'{name}' is longer than {limit} characters")
         return value
 
-    def _history(self, items: Any, objects: tuple[str, ...]) -> list[str]:
+    def _history(self, items: Any, objects: tuple[str, ...]) -> tuple[list[str], tuple[int, ...]]:
+        """The canonical actions and the indices of those marked failed (an item ending in ``" (failed)"``)."""
         if items is None:
-            return []
+            return [], ()
         if not isinstance(items, list) or not all(isinstance(h, str) for h in items):
             raise HTTPError(400, "'history' must be a list of action strings")
         if len(items) > self.limits.max_history:
             raise HTTPError(400, f"'history' holds more than {self.limits.max_history} actions")
-        out = []
+        out, failed = [], []
         for i, text in enumerate(items):
+            if text.rstrip().endswith(FAILED_MARK.strip()):
+                failed.append(i)
+                text = text.rstrip()[: -len(FAILED_MARK.strip())]
             action = parse_action_lenient(text, objects)
             if action is None:
                 raise HTTPError(400, f"history[{i}] is not an action over the served object types: {text[:80]!r}")
             out.append(action.text)
-        return out
+        return out, tuple(failed)
 
     def _images(self, refs: Any) -> list[Any]:
         if not isinstance(refs, list) or not refs:
@@ -75,10 +80,13 @@ class PlannerService:
             raise HTTPError(413, f"{len(refs)} images; at most {self.limits.max_images} a request")
         return [decode_image(r, self.limits) for r in refs]
 
-    def _act(self, images: list[Any], task: str, history: list[str], objects: tuple[str, ...]) -> str:
+    def _act(self, images: list[Any], task: str, history: tuple[list[str], tuple[int, ...]],
+             objects: tuple[str, ...]) -> str:
         from svll.eval.policies.base import PolicyInput
 
-        inp = PolicyInput(images=images, task=task, history=history, known_objects=objects, step=len(history))
+        actions, failed = history
+        inp = PolicyInput(images=images, task=task, history=actions, known_objects=objects, step=len(actions),
+                          history_failed=failed)
         future = self.batcher.submit(inp, key=objects)
         try:
             out = future.result(timeout=self.batching.timeout_s)

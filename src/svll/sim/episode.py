@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 from svll.actions import Action
 from svll.sim.expert import Belief, Decision, decide, history_plan, ranked_receptacles
-from svll.sim.rules import apply_action
+from svll.sim.rules import apply_action, check_action
 from svll.sim.scenes import Instance, sample_instance
 from svll.sim.tasks import STEP_LIMITS, Task
 from svll.sim.views import View, current_views
@@ -309,9 +309,11 @@ def mistake_action(sim: Simulation, previous: Action | None, rng: random.Random)
 
     One kind is drawn among those possible here: ``unseen`` (navigate to a receptacle the task's
     objects may be in that the agent has not seen: the rules reject it), ``repeat`` (the previous
-    action, if any, again, unless it was ``Observe()``: at the same place this is usually rejected)
-    or ``detour`` (navigate to another seen receptacle: accepted, but no progress).
-    ``TaskCompleted()`` is never a mistake (it would end the episode).
+    action, if any, again, unless it was ``Observe()``: at the same place this is usually rejected),
+    ``detour`` (navigate to another seen receptacle: accepted, but no progress) or ``reach`` (the
+    task's manipulation where it cannot be done yet: ``Pick`` of a task object not here,
+    ``Place`` into a goal receptacle the agent is not at, ``Toggle`` of a target not here; only those
+    the rules reject). ``TaskCompleted()`` is never a mistake (it would end the episode).
 
     Returns:
         The action, or ``None`` when no kind applies.
@@ -322,11 +324,28 @@ def mistake_action(sim: Simulation, previous: Action | None, rng: random.Random)
         "unseen": [Action("Navigate", r) for r in sorted(plausible - set(b.seen) - set(b.assumed))],
         "repeat": [previous] if previous is not None and previous.verb not in ("Observe", "TaskCompleted") else [],
         "detour": [Action("Navigate", r) for r in sorted(b.seen) if r != b.place],
+        "reach": _premature_manipulations(sim),
     }
-    options = [k for k in ("unseen", "repeat", "detour") if kinds[k]]
+    options = [k for k in ("unseen", "repeat", "detour", "reach") if kinds[k]]
     if not options:
         return None
     return rng.choice(kinds[rng.choice(options)])
+
+
+def _premature_manipulations(sim: Simulation) -> list[Action]:
+    """The task's unfinished manipulations that the rules reject in the current state (``reach`` mistakes)."""
+    state, types = sim.state, sim.scene.types
+    wanted: list[Action] = []
+    for atom in sim.task.atoms:
+        if atom.holds(state):
+            continue
+        if atom.kind in ("hold", "in") and state.held != atom.target:
+            wanted.append(Action("Pick", atom.target))
+        if atom.kind == "in" and atom.receptacle is not None and state.held == atom.target:
+            wanted.append(Action("Place", atom.receptacle))
+        if atom.kind in ("on", "off") and types.is_toggleable(atom.target):
+            wanted.append(Action("Toggle", atom.target))
+    return sorted({a for a in wanted if not check_action(sim.scene, state, a).executed}, key=lambda a: a.text)
 
 
 def make_instance(seed: int, category: str) -> Instance:

@@ -7,7 +7,8 @@
   one object per step (assistant turn) with ``decidable_from_frame``, ``category``, ``subtype``,
   ``task_id`` and ``perturbation`` (what changed on its own just before this step's frame, or null),
   plus ``mistake: true`` and ``executed`` on the deliberate mistakes of recovery demonstrations
-  (``mistake_rate``); the reader puts it into each step's ``meta``. With ``mistake_history="executed"``
+  (``mistake_rate``) and ``executed: false`` on any other step the rules rejected; the reader puts it into
+  each step's ``meta`` and lists the rejected ones in later steps' ``history_failed``. With ``mistake_history="executed"``
   a rejected mistake is answered by a ``<|feedback|>`` turn instead, so the reader counts it as a failed
   action, neither a step nor in any history.
 - ``images/<run>/<task_id>/<step>_<k>.png``: the frames (``<run>`` names the generation settings, so
@@ -174,7 +175,8 @@ def episode_record(
                 "subtype": inst.task.subtype,
                 "task_id": task_id,
                 "perturbation": before,
-                **({"mistake": True, "executed": step.result.executed} if step.mistake else {}),
+                **({"mistake": True} if step.mistake else {}),
+                **({"executed": step.result.executed} if step.mistake or not step.result.executed else {}),
             }
         )
     return {"id": task_id, "messages": messages, "images": images, "step_meta": step_meta}

@@ -26,7 +26,7 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from accelerate.utils import gather_object
@@ -297,18 +297,28 @@ class Stage3Result:
     report: dict[str, Any]
 
 
-def resolve_history(cfg: Stage3Config) -> tuple[str, int | None, str | None]:
+class ResolvedPrompt(NamedTuple):
+    """The prompt format Stage 3 trains in (:func:`resolve_history`)."""
+
+    history: str
+    max_history: int | None
+    system: str | None
+    mark_failed: bool
+
+
+def resolve_history(cfg: Stage3Config) -> ResolvedPrompt:
     """The prompt format Stage 3 trains in: the config's, else the Stage-2 checkpoint's, else the defaults.
 
-    Returns ``(history, max_history, system)``: ``full``, all actions and the built-in system text
-    when neither says.
+    Returns ``(history, max_history, system, mark_failed)``: ``full``, all actions, the built-in system
+    text and unmarked failures when neither says.
     """
     saved = load_saved_config(cfg.model.name_or_path) if Path(cfg.model.name_or_path).is_dir() else None
     saved_prompt = (saved or {}).get("prompt", {}) or {}
     history = cfg.prompt.history or saved_prompt.get("history") or "full"
     max_history = cfg.prompt.max_history if cfg.prompt.max_history is not None else saved_prompt.get("max_history")
     system = cfg.prompt.system if cfg.prompt.system is not None else saved_prompt.get("system")
-    return history, max_history, system
+    mark = cfg.prompt.mark_failed if cfg.prompt.mark_failed is not None else bool(saved_prompt.get("mark_failed"))
+    return ResolvedPrompt(history, max_history, system, mark)
 
 
 def load_pairs(cfg: Stage3Config) -> list[PreferencePair]:
@@ -354,9 +364,10 @@ def build_stage3(cfg: Stage3Config, *, progress: bool = True, loaded: tuple[Any,
     a saved directory of the same model when the prompt format is read from it.
     """
     # Config: the prompt format is the Stage-2 model's unless set here.
-    history, max_history, system = resolve_history(cfg)
+    history, max_history, system, mark_failed = resolve_history(cfg)
     cfg = cfg.model_copy(deep=True)
     cfg.prompt.history, cfg.prompt.max_history, cfg.prompt.system = history, max_history, system
+    cfg.prompt.mark_failed = mark_failed
 
     # Data first: a bad file fails before the model loads.
     pairs = load_pairs(cfg)
@@ -379,7 +390,7 @@ def build_stage3(cfg: Stage3Config, *, progress: bool = True, loaded: tuple[Any,
         )
     encoder = StepEncoder(
         processor, history=history, max_history=max_history, max_length=cfg.train.max_length,
-        images_kwargs=images_kwargs(cfg.model), system=system,
+        images_kwargs=images_kwargs(cfg.model), system=system, mark_failed=mark_failed,
     )
     b = cfg.bdpo
     loss = BiasDPOLoss(

@@ -285,6 +285,7 @@ def run_sft(cfg: SFTStageConfig, *, progress: bool = True) -> SFTResult:
         max_history=cfg.prompt.max_history,
         use_thoughts=cfg.prompt.use_thoughts,
         system=cfg.prompt.system,
+        mark_failed=cfg.prompt.mark_failed,
         max_length=cfg.train.max_length,
         images_kwargs=images_kwargs(cfg.model),
     )

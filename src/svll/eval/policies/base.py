@@ -6,6 +6,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
+from svll.data.records import HISTORY_FAILED, Step
 from svll.envs.base import Oracle
 
 __all__ = ["Policy", "PolicyInput", "PolicyOptions"]
@@ -24,6 +25,8 @@ class PolicyInput:
         step: the 0-based index of this step in its episode.
         oracle: the environment's scoring facts; filled only for a policy whose ``uses_oracle`` is true
             (the expert), ``None`` for every other policy.
+        history_failed: indices into ``history`` of the actions the environment rejected, ascending
+            (only an ``attempted`` history holds any).
     """
 
     images: list[Any]
@@ -33,6 +36,19 @@ class PolicyInput:
     episode_id: str = ""
     step: int = 0
     oracle: Oracle | None = None
+    history_failed: tuple[int, ...] = ()
+
+    def to_step(self, images: list[Any] | None = None, meta: dict[str, Any] | None = None) -> Step:
+        """This input as a prompt :class:`~svll.data.records.Step` (no action), ``history_failed`` in its meta.
+
+        Args:
+            images: the step's images instead of :attr:`images` (e.g. saved paths, blanked frames).
+            meta: more meta keys.
+        """
+        extra = {HISTORY_FAILED: list(self.history_failed)} if self.history_failed else {}
+        return Step(episode_id=self.episode_id, step=self.step, task=self.task,
+                    images=list(self.images if images is None else images), history=list(self.history), action="",
+                    meta={**(meta or {}), **extra})
 
 
 @runtime_checkable
@@ -61,6 +77,7 @@ class PolicyOptions:
         temperature: 0 for greedy decoding; above 0 samples (``hf``, ``openai``).
         history: ``"blocked"`` or ``"full"``; ``None``: the checkpoint's saved prompt format (``hf``), else ``full``.
         max_history: keep only the most recent actions in the prompt; ``None``: the checkpoint's, else all.
+        mark_failed: mark the history's rejected actions ``(failed)``; ``None``: the checkpoint's (``hf``), else off.
         free_decoding: ``hf``: do not constrain decoding to the action grammar.
         blank_images: ``hf``: feed a blank frame of the same size instead of each observation.
         max_new_tokens: generation budget; ``None``: the longest legal action when constrained, else 48.
@@ -78,6 +95,7 @@ class PolicyOptions:
     temperature: float = 0.0
     history: str | None = None
     max_history: int | None = None
+    mark_failed: bool | None = None
     free_decoding: bool = False
     blank_images: bool = False
     max_new_tokens: int | None = None

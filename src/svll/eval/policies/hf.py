@@ -4,8 +4,9 @@
 adapter, loaded over the base its ``svll_config.yaml`` names and merged for inference). The prompt is
 built by the training prompt builder (:func:`svll.data.prompts.build_messages` through
 :class:`~svll.modeling.collate.StepEncoder`), with the history channel blocked or full as the checkpoint's
-saved config says unless overridden, and with the system text it was trained with (``prompt.system``
-in that config; the built-in one when absent). Decoding is constrained to the action grammar by default (not
+saved config says unless overridden, with the system text it was trained with (``prompt.system``
+in that config; the built-in one when absent), and with rejected history actions marked when it was
+trained so (``prompt.mark_failed``). Decoding is constrained to the action grammar by default (not
 for a checkpoint trained with thoughts, whose answer starts with free text).
 """
 
@@ -20,7 +21,6 @@ import torch
 from PIL import Image
 
 from svll.config import load_saved_config
-from svll.data.records import Step
 from svll.errors import ModelLoadError, SvllError
 from svll.eval.offline import generate_responses
 from svll.eval.policies.base import PolicyInput, PolicyOptions
@@ -67,7 +67,7 @@ class HFPolicy:
 
     Args:
         path: see :func:`load_checkpoint`.
-        options: ``history``, ``max_history``, ``free_decoding``, ``blank_images``, ``temperature``,
+        options: ``history``, ``max_history``, ``mark_failed``, ``free_decoding``, ``blank_images``, ``temperature``,
             ``seed``, ``max_new_tokens``, ``device``, ``dtype`` are read.
         name: shown in reports (default ``hf:PATH``).
     """
@@ -86,10 +86,11 @@ class HFPolicy:
         if self.history not in ("blocked", "full"):
             raise SvllError(f"history must be 'blocked' or 'full', got {self.history!r}")
         self.max_history = opts.max_history if opts.max_history is not None else prompt.get("max_history")
+        self.mark_failed = bool(prompt.get("mark_failed", False)) if opts.mark_failed is None else opts.mark_failed
         images_kwargs = {k: model_cfg[k] for k in ("min_pixels", "max_pixels") if model_cfg.get(k)}
         self.encoder = StepEncoder(
             processor, history=self.history, max_history=self.max_history, images_kwargs=images_kwargs,
-            system=prompt.get("system"),
+            system=prompt.get("system"), mark_failed=self.mark_failed,
         )
         # A model trained on thought + action writes a thought first; the grammar only covers the action.
         self.use_thoughts = bool(prompt.get("use_thoughts", False))
@@ -120,11 +121,7 @@ class HFPolicy:
         objects = {inp.known_objects for inp in inputs}
         if len(objects) > 1:
             raise SvllError("one batch mixes environments with different object sets")
-        steps = [
-            Step(episode_id=inp.episode_id, step=inp.step, task=inp.task, images=self._images(inp.images),
-                 history=list(inp.history), action="")
-            for inp in inputs
-        ]
+        steps = [inp.to_step(self._images(inp.images)) for inp in inputs]
         trie = self.trie(inputs[0].known_objects) if self.constrained else None
         free_budget = THOUGHTS_MAX_NEW_TOKENS if self.use_thoughts else FREE_DECODING_MAX_NEW_TOKENS
         max_new = self.max_new_tokens or (trie.max_length if trie is not None else free_budget)

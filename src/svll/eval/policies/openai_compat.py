@@ -21,7 +21,6 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 from svll.data.prompts import build_messages
-from svll.data.records import Step
 from svll.errors import SvllError
 from svll.eval.policies.base import PolicyInput, PolicyOptions
 
@@ -75,7 +74,7 @@ class OpenAIPolicy:
     Args:
         model: the model name sent in each request.
         options: ``base_url``, ``api_key_env``, ``timeout``, ``retries``, ``concurrency``, ``temperature``,
-            ``max_new_tokens``, ``history``, ``max_history``, ``seed`` are read.
+            ``max_new_tokens``, ``history``, ``max_history``, ``mark_failed``, ``seed`` are read.
         name: shown in reports (default ``openai:MODEL``).
     """
 
@@ -96,14 +95,15 @@ class OpenAIPolicy:
         self.max_tokens = opts.max_new_tokens or 256
         self.history = opts.history or "full"
         self.max_history = opts.max_history
+        self.mark_failed = bool(opts.mark_failed)
         self.seed = opts.seed
         self.backoff_s = float(opts.extra.get("backoff_s", 1.0))
 
     def request_body(self, inp: PolicyInput) -> dict[str, Any]:
         """The JSON body for one input."""
-        step = Step(episode_id=inp.episode_id, step=inp.step, task=inp.task, images=list(inp.images),
-                    history=list(inp.history), action="")
-        messages = build_messages(step, history=self.history, max_history=self.max_history, include_target=False)
+        step = inp.to_step()
+        messages = build_messages(step, history=self.history, max_history=self.max_history, include_target=False,
+                                  mark_failed=self.mark_failed)
         return {
             "model": self.model,
             "messages": to_chat_messages(messages, list(inp.images)),
