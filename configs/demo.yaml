@@ -4,15 +4,14 @@
 # evaluated closed-loop on the same held-out test-split tasks. Aimed at under 20 minutes on 2 CPU cores.
 # Tuned on val-split tasks, never on the test split: batch 8 learnt more per second than 4 or 16, the
 # xs model more per step than wider or deeper ones, a short system text halves the prompt, and a
-# from-scratch vision encoder trains (freeze.vision_encoder: false), and more steps helped up to ~10,000
-# (the Direct Stage 2 recipe: 0.59 -> 0.67 next-action accuracy from 4,000 to 8,000 steps; on the encoded
-# path 0.52 -> 0.62 from 3,500 to 7,000; past 10,000 no longer clearly: val SR 28.5% at 10,000, 23.5% and
-# 35% at 14,000 over two data orders, 28.5% at 18,000, and single runs differ by +-6 points), so Stage 2
-# gets most of the 20 minutes: Stage 1 1,500 steps, Stage 2 and Direct Stage 2 10,000 each, side by side on
-# the two cores (until 2026-12-16: 3,500 each, one after the other; until 2026-12-18: 7,000, before svll's
-# faster vision forwards, model.fast_path). At 14,000 the demo would pass 20 minutes on a slower day
-# (2026-12-21: the two ran at 16-19 steps/s each, not 23.5; that run was stopped at 13%).
-# 1,000 episodes: 600 or 2,000 gave 21-21.5% val SR at 14,000 steps (docs/results.md, 2026-12-21).
+# from-scratch vision encoder trains (freeze.vision_encoder: false). Steps are what the model needs most:
+# the Direct Stage 2 recipe at 16,000 steps solved 35.3%, 39.3% and 45.7% of 300 held-out tasks in three runs
+# on 2026-12-21 (49.3% and 49.0% on 2026-12-14, before the simulator's changes of 2026-12-16), where 10,000
+# gave 27-34.5% in the demos; single runs differ by 6-10 points (docs/results.md, 2026-12-21). So Stage 2 gets most of the 20 minutes:
+# Stage 1 1,500 steps, Stage 2 and Direct Stage 2 16,000 each, side by side on the two cores (until
+# 2026-12-16: 3,500 each, one after the other; until 2026-12-18: 7,000; until 2026-12-21: 10,000). On the
+# slowest day measured (2026-12-21, 19.6 steps/s each) the pipeline takes ~16.5 minutes.
+# 1,000 episodes: 600, 2,000 or 3,000 gave no more (docs/results.md, 2026-12-21).
 # Measured: README "Headline results" and docs/results.md.
 # Stages 1-2 encode their training steps once before the first step (train.pre_encode, auto: ~0.3 GB here),
 # so a step only gathers tensors and no data-loader worker is needed (benchmarks/train_throughput.py).
@@ -44,7 +43,7 @@ stage2:
     freeze: {vision_encoder: false}
     prompt: {system: "Next action."}
     data: {eval_fraction: 0.05}
-    train: {max_steps: 10000, batch_size: 8, learning_rate: 2.0e-3, warmup_ratio: 0.05, lr_scheduler: cosine,
+    train: {max_steps: 16000, batch_size: 8, learning_rate: 2.0e-3, warmup_ratio: 0.05, lr_scheduler: cosine,
             logging_steps: 100, save_steps: 1000, save_total_limit: 1, dataloader_workers: 0}
 direct_stage2:
   overrides: {}            # the ablation differs from Stage 2 only in starting from the base
