@@ -361,6 +361,10 @@ def test_recovery_demonstrations_with_another_history_than_evaluation_are_flagge
     (warning,) = config_warnings(cfg("data.mistake_rate=0.1", "eval.history_actions=executed",
                                      "data.mistake_history=attempted"))
     assert "data.mistake_history=attempted" in warning and "histories differ" in warning
+    # failure marks need rejected actions in the training histories
+    assert config_warnings(cfg("stage2.overrides.prompt.mark_failed=true", "data.mistake_rate=0.1")) == []
+    (warning,) = config_warnings(cfg("stage2.overrides.prompt.mark_failed=true"))
+    assert warning.startswith("stage2, direct_stage2 prompt.mark_failed") and "only in evaluation" in warning
 
 
 def test_eval_protocol_and_observe_frames_settings(tmp_path):

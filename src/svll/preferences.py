@@ -121,7 +121,7 @@ class _Collector:
             self.dropped[f"cap ({violation})"] += 1
             return False
         image_paths = [self.images.save(img) for img in inp.images]
-        key = (tuple(Path(p).name for p in image_paths), inp.task, tuple(inp.history), rejected)
+        key = (tuple(Path(p).name for p in image_paths), inp.task, tuple(inp.history), inp.history_failed, rejected)
         if key in self.keys:
             self.dropped["duplicate"] += 1
             return False

@@ -463,6 +463,12 @@ def config_warnings(cfg: PipelineConfig) -> list[str]:
         out.append(f"data.mistake_history={mistake_history(cfg)} (where rejected mistakes go in the training "
                    f"histories) differs from eval.history_actions={cfg.eval.history_actions}: the training and "
                    "evaluation histories differ")
+    marked = [name for name, c in resolve_stage_configs(cfg).items()
+              if name != "stage1" and getattr(c.prompt, "mark_failed", False)]
+    if marked and (not cfg.data.mistake_rate or mistake_history(cfg) == "executed"):
+        out.append(f"{', '.join(marked)} prompt.mark_failed is on but no training history holds a rejected action "
+                   f"(data.mistake_rate={cfg.data.mistake_rate}, data.mistake_history={mistake_history(cfg)}): the "
+                   "model never sees a '(failed)' mark in training, only in evaluation")
     return out
 
 
