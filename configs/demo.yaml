@@ -6,11 +6,12 @@
 # xs model more per step than wider or deeper ones, a short system text halves the prompt, and a
 # from-scratch vision encoder trains (freeze.vision_encoder: false). Steps are what the model needs most:
 # the Direct Stage 2 recipe at 16,000 steps solved 35.3%, 39.3% and 45.7% of 300 held-out tasks in three runs
-# on 2026-12-21 (49.3% and 49.0% on 2026-12-14, before the simulator's changes of 2026-12-16), where 10,000
-# gave 27-34.5% in the demos; single runs differ by 6-10 points (docs/results.md, 2026-12-21). So Stage 2 gets most of the 20 minutes:
-# Stage 1 1,500 steps, Stage 2 and Direct Stage 2 16,000 each, side by side on the two cores (until
-# 2026-12-16: 3,500 each, one after the other; until 2026-12-18: 7,000; until 2026-12-21: 10,000). On the
-# slowest day measured (2026-12-21, 19.6 steps/s each) the pipeline takes ~16.5 minutes.
+# on 2026-12-21 (49.3% and 49.0% on 2026-12-14, before the simulator's changes of 2026-12-16), where its
+# 10,000-step demo rows gave 27.0% and 34.5%; single runs differ by 6-10 points (docs/results.md, 2026-12-21).
+# So Stage 2 gets most of the 20 minutes: Stage 1 1,500 steps, Stage 2 and Direct Stage 2 16,000 each, side by
+# side on the two cores (until 2026-12-16: 3,500 each, one after the other; until 2026-12-18: 7,000; until
+# 2026-12-21: 10,000). The pipeline took 13 minutes at 25.4 steps/s each; at the slowest speed measured
+# (19.6 steps/s, the morning of 2026-12-21) it would take about 16.
 # 1,000 episodes: 600, 2,000 or 3,000 gave no more (docs/results.md, 2026-12-21).
 # Measured: README "Headline results" and docs/results.md.
 # Stages 1-2 encode their training steps once before the first step (train.pre_encode, auto: ~0.3 GB here),

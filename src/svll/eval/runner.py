@@ -10,10 +10,11 @@ environment and records the action, whether it was executed, the violation and t
 The policy's history ``h_t`` lists, by default (``history_actions="attempted"``), every parsed action
 so far, rejected ones too: svll's prompts carry no feedback turn, and a changing history lets a policy
 move on from a rejected action. The rejected ones' indices go with it (``PolicyInput.history_failed``),
-so a model trained with ``prompt.mark_failed`` sees them marked ``(failed)``. ``history_actions="executed"``
-lists only the executed actions, the paper's wording for ``h_t`` and the convention of Embodied-Reasoner's data (an action answered by
-``<|feedback|>`` is not in the history) and of every training history; a rejected action then leaves
-the policy's input unchanged, so a greedy policy that chose it once chooses it again and stalls.
+so a model trained with ``prompt.mark_failed`` sees them marked ``(failed)``.
+``history_actions="executed"`` lists only the executed actions, the paper's wording for ``h_t`` and the
+convention of Embodied-Reasoner's data (an action answered by ``<|feedback|>`` is not in the history)
+and of every training history; a rejected action then leaves the policy's input unchanged, so a greedy
+policy that chose it once chooses it again and stalls.
 
 An episode ends when the policy says ``TaskCompleted()``, at its category's step limit, or, with
 ``stop_on_loop``, when the loop detector fires. Its expert length ``l_i`` is the task's

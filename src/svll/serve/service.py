@@ -62,11 +62,11 @@ class PlannerService:
             raise HTTPError(400, "'history' must be a list of action strings")
         if len(items) > self.limits.max_history:
             raise HTTPError(400, f"'history' holds more than {self.limits.max_history} actions")
-        out, failed = [], []
+        out, failed, mark = [], [], FAILED_MARK.strip()
         for i, text in enumerate(items):
-            if text.rstrip().endswith(FAILED_MARK.strip()):
+            if text.rstrip().endswith(mark):
                 failed.append(i)
-                text = text.rstrip()[: -len(FAILED_MARK.strip())]
+                text = text.rstrip()[: -len(mark)]
             action = parse_action_lenient(text, objects)
             if action is None:
                 raise HTTPError(400, f"history[{i}] is not an action over the served object types: {text[:80]!r}")
