@@ -91,6 +91,10 @@ def main() -> None:
     rec = _good_record()
     k = _assistant_turn(rec)
     rec["messages"][k]["content"] = "I will fly. <DecisionMaking>fly to Moon</DecisionMaking>"
+    # Without the echo: an echo would say what was executed, which is then the step's action whatever the text.
+    echo = rec["messages"][k + 1]["content"]
+    rec["messages"][k + 1]["content"] = echo.replace('After executing your previous "navigate to GarbageCan", you get this new image above.\n', "")
+    assert rec["messages"][k + 1]["content"] != echo
     _write("unknown_verb.json", rec)
     expected["unknown_verb.json"] = f"messages[{k}].content"
 

@@ -27,6 +27,22 @@ The five records (what svll must read from them is worked out in tests/data/test
 3. the same without an echo for ``navigate to the spaceship``: nothing in the room matches.
 4. a clean episode: ``observe``, ``navigate to Drawer``, ``open Drawer``, ``end``.
 
+``mixed.json`` is a log set as a run of the evaluator over a weak model leaves it, in the same shape:
+
+0. a normal episode: ``navigate to CounterTop``, ``pickup Apple``, ``navigate to Fridge``, ``open
+   Fridge``, ``put Fridge``, ``end``.
+1. an episode with no executed action: three outputs naming no action, each answered by the
+   illegal-action prompt; the evaluator stops after three model calls in a row since it last ran an
+   action (``MAX_MODEL_INFER_COUNT``), so the fourth output is never answered.
+2. an episode with no executed action: ``pickup Mug`` three times, each answered by ``<|feedback|>``;
+   the fourth identical output ends the episode unanswered (the same action a fourth time in a row).
+3. matcher-corrected actions: the evaluator reads the first ``<DecisionMaking>`` span (case-sensitive),
+   svll the last (any case): a turn whose first span is ``move forward`` and whose last is ``turn left``
+   (no svll verb) is echoed ``move forward``; ``observe`` then ``look around the room`` is echoed
+   ``observe``; ``navigate to Sink`` then ``toggle Faucet`` (another verb) is echoed ``navigate to
+   Sink``; ``navigate to the white box`` (the matcher picked the Fridge) is echoed ``navigate to
+   Fridge``; then ``end``.
+
 ``result.json`` is record 1 as the evaluator's ``test`` saves it: ``messages`` and the ``trajectory``
 (one entry per executed, failed or illegal action, then ``end``), no ``images`` list.
 
@@ -134,7 +150,10 @@ class Episode:
 
     def model(self, thought: str, action: str | None) -> Episode:
         """An assistant turn; ``action=None``: an output without a <DecisionMaking> span."""
-        text = thought if action is None else f"{thought} <DecisionMaking>{action}</DecisionMaking>"
+        return self.said(thought if action is None else f"{thought} <DecisionMaking>{action}</DecisionMaking>")
+
+    def said(self, text: str) -> Episode:
+        """An assistant turn whose whole output is ``text``."""
         self.messages.append({"role": "assistant", "content": text})
         self._response = text
         return self
@@ -240,19 +259,64 @@ def episodes() -> list[Episode]:
     return [e0, e1, e2, e3, e4]
 
 
+def mixed_episodes() -> list[Episode]:
+    """The records of ``mixed.json`` (see the module's docstring)."""
+    normal = (
+        Episode("mixed_normal", "Put the Apple in the Fridge.")
+        .model("The Apple should be on the counter.", "navigate to CounterTop")
+        .executed("navigate to CounterTop")
+        .model("There it is.", "pickup Apple")
+        .executed("pickup Apple")
+        .model("Now the Fridge.", "navigate to Fridge")
+        .executed("navigate to Fridge")
+        .model("It is closed.", "open Fridge")
+        .executed("open Fridge")
+        .model("In it goes.", "put Fridge")
+        .executed("put Fridge")
+        .model("The Apple is in the Fridge.", "end")
+    )
+    illegal = Episode("mixed_all_illegal", "Find the Mug.")
+    for thought in ("I am not sure what to do.", "Maybe I should turn around.", "Let me think again."):
+        illegal.model(thought, None).illegal()
+    illegal.model("I will look around.", "observe")
+    feedback = Episode("mixed_all_feedback", "Pick up the Mug.")
+    for _ in range(3):
+        feedback.model("The Mug is right there.", "pickup Mug").failed(
+            feedback_interact("pickup", "Mug", "pickup Mug"), "pickup", "Mug")
+    feedback.model("The Mug is right there.", "pickup Mug")
+    corrected = (
+        Episode("mixed_matcher_corrected", "Wash the Apple in the Sink.", ("CounterTop", "Fridge", "Sink"))
+        .said("The Sink is far. <DecisionMaking>move forward</DecisionMaking> and then "
+              "<decisionmaking>turn left</decisionmaking>.")
+        .executed("move forward")
+        .said("The format is <DecisionMaking>observe</DecisionMaking>, so: "
+              "<DecisionMaking>look around the room</DecisionMaking>")
+        .executed("observe")
+        .said("First <DecisionMaking>navigate to Sink</DecisionMaking>, then "
+              "<DecisionMaking>toggle Faucet</DecisionMaking>")
+        .executed("navigate to Sink")
+        .model("The Apple may be in the white box.", "navigate to the white box")
+        .executed("navigate to Fridge")
+        .model("I give up.", "end")
+    )
+    return [normal, illegal, feedback, corrected]
+
+
 def main() -> None:
     if OUT.exists():
         shutil.rmtree(OUT)
     (OUT / "images").mkdir(parents=True)
     records = [e.record() for e in episodes()]
+    mixed = [e.record() for e in mixed_episodes()]
     n = 0
-    for rec in records:
+    for rec in records + mixed:
         for path in rec["images"]:
             Image.new("RGB", (8, 8), (37 * n % 256, 91 * n % 256, 173 * n % 256)).save(OUT / path)
             n += 1
     (OUT / "transcripts.json").write_text(json.dumps(records, indent=1) + "\n")
+    (OUT / "mixed.json").write_text(json.dumps(mixed, indent=1) + "\n")
     (OUT / "result.json").write_text(json.dumps(result_json(), indent=4) + "\n")
-    print(f"wrote {len(records)} records, a result.json and {n} images to {OUT}")
+    print(f"wrote {len(records)} + {len(mixed)} records, a result.json and {n} images to {OUT}")
 
 
 def result_json() -> dict[str, Any]:

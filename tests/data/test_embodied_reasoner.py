@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import json
 import os
@@ -11,6 +12,7 @@ from typing import Any
 import pytest
 from PIL import Image
 
+from svll.actions import parse_action
 from svll.cli import main as cli_main
 from svll.data.embodied_reasoner import (
     INVALID_ACTION_PROMPT,
@@ -18,6 +20,7 @@ from svll.data.embodied_reasoner import (
     read_embodied_reasoner_tasks,
 )
 from svll.data.records import Step
+from svll.data.validate import validate_file
 from svll.errors import DataError
 
 REPO = Path(__file__).resolve().parents[2]
@@ -233,6 +236,7 @@ def test_test_tasks_errors(tmp_path: Path) -> None:
 # templates. What each must give follows from evaluate.py's rules, worked out turn by turn below.
 
 TRANSCRIPTS = ASSETS / "er_transcripts" / "transcripts.json"
+MIXED = ASSETS / "er_transcripts" / "mixed.json"
 ER_DIR = Path(os.environ.get("SVLL_ER_DIR", Path(__file__).resolve().parents[2] / ".." / "shared" / "er"))
 
 
@@ -275,8 +279,9 @@ def test_transcripts_convert_with_er_rules() -> None:
 
 
 def test_transcripts_cli_report_the_counts(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    counts = ("4 failed actions (3 <|feedback|>, 1 illegal-action prompts), 1 unanswered last turns, "
-              "3 echoed actions differing from the assistant's text, 1 objects resolved by the matcher")
+    counts = ("4 failed actions (3 <|feedback|>, 1 illegal-action prompts), 0 episodes with no executed action, "
+              "3 echoed actions differing from the assistant's text, 1 unanswered last turns, "
+              "1 objects resolved by the matcher")
     out = tmp_path / "s.jsonl"
     rc = cli_main(["data", "convert", "--format", "embodied-reasoner", str(TRANSCRIPTS), "--out", str(out),
                    "--on-error", "skip"])
@@ -288,8 +293,16 @@ def test_transcripts_cli_report_the_counts(tmp_path: Path, capsys: pytest.Captur
     rc = cli_main(["data", "validate", str(TRANSCRIPTS)])
     captured = capsys.readouterr()
     assert rc == 2
-    assert "5 records, 1 bad; 18 images, 0 unreadable; " + counts in captured.out
+    assert "5 records, 1 bad; 18 images, 0 unreadable; 17 steps; " + counts in captured.out
     assert captured.err.count("record 3, field 'messages[4].content'") == 1
+
+
+def _transcript_script() -> Any:
+    """scripts/make_er_transcripts.py, which writes tests/assets/er_transcripts."""
+    spec = importlib.util.spec_from_file_location("make_er_transcripts", REPO / "scripts" / "make_er_transcripts.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    return script
 
 
 def test_transcript_fixture_follows_er_templates() -> None:
@@ -299,15 +312,13 @@ def test_transcript_fixture_follows_er_templates() -> None:
     er: dict[str, Any] = {}
     exec(compile(prompt.read_text(), str(prompt), "exec"), er)  # string constants only
     assert er["INVALID_ACTION_PROMPT"] == INVALID_ACTION_PROMPT
-    spec = importlib.util.spec_from_file_location("make_er_transcripts", REPO / "scripts" / "make_er_transcripts.py")
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = _transcript_script()
     for name in ("EMBODIED_SYSTEM_PROMPT", "TASK_PREFIX_PUT", "USER_IMAGE_PREFIX", "USER_IMAGE_PREFIX_ERROR",
                  "USER_IMAGE_PREFIX_MOVE_FORWARD", "INVALID_ACTION_PROMPT"):
         assert getattr(script, name) == er[name], name
-    # The shipped file is what the script writes.
-    records = [e.record() for e in script.episodes()]
-    assert json.loads(TRANSCRIPTS.read_text()) == records
+    # The shipped files are what the script writes.
+    assert json.loads(TRANSCRIPTS.read_text()) == [e.record() for e in script.episodes()]
+    assert json.loads(MIXED.read_text()) == [e.record() for e in script.mixed_episodes()]
 
 
 def _transcript(*turns: dict[str, str]) -> dict[str, Any]:
@@ -350,17 +361,14 @@ def test_echo_and_matcher_rules(tmp_path: Path) -> None:
 
 
 ECHO_BAD = {
-    # A different verb in the echo than in the assistant's turn: not what the evaluator would echo.
-    "verb_mismatch": ((_asst("", "pickup Apple"), _echo("navigate to Fridge"), _asst("", "end")),
-                      "messages[3].content", "not the action"),
     # An echo the evaluator could not have written (not an AI2-THOR type).
     "unknown_echoed_object": ((_asst("", "navigate to Moon"), _echo("navigate to Moon"), _asst("", "end")),
                               "messages[3].content", "unknown object 'Moon'"),
-    # No verb at all but an echo: the evaluator would have answered with the illegal-action prompt.
-    "echo_after_no_verb": ((_asst("", "fly to Fridge"), _echo("navigate to Fridge"), _asst("", "end")),
-                           "messages[2].content", "no action verb"),
-    # Only an unanswered turn: no step.
-    "only_unanswered": ((_asst("", "navigate to Fridge"),), "messages", "empty episode"),
+    # No verb and no echo: nothing says what ran.
+    "no_verb_no_echo": ((_asst("", "turn left"), _user("new frame"), _asst("", "end")),
+                        "messages[2].content", "bad action 'turn left'"),
+    # No assistant turn at all: not an episode.
+    "no_assistant_turn": ((), "messages", "no assistant turn"),
 }
 
 
@@ -371,6 +379,96 @@ def test_echo_errors_name_the_turn(tmp_path: Path, name: str) -> None:
     with pytest.raises(DataError, match=reason) as ei:
         read_embodied_reasoner(path)
     assert (ei.value.record, ei.value.field) == (0, field)
+
+
+def test_echo_is_the_step_whatever_the_model_wrote(tmp_path: Path) -> None:
+    both_spans = ("<DecisionMaking>navigate to Fridge</DecisionMaking>, or should I "
+                  "<decisionmaking>open Fridge</decisionmaking>?")
+    recs = [
+        # No svll verb (a direction Embodied-Reasoner does not have, paraphrases): the echo says what ran.
+        _transcript(_asst("", "turn left"), _echo("move forward"),
+                    _asst("", "look around the room"), _echo("observe"),
+                    _asst("", "go over to the fridge"), _echo("navigate to Fridge"), _asst("", "end")),
+        # The evaluator reads the first span (case-sensitive), svll the last: another verb in svll's reading.
+        _transcript({"role": "assistant", "content": both_spans}, _echo("navigate to Fridge"), _asst("", "end")),
+    ]
+    res = read_embodied_reasoner(_write(tmp_path, recs))
+    assert [s.action for s in res.steps] == [
+        "MoveForward()", "Observe()", "Navigate(Fridge)", "TaskCompleted()", "Navigate(Fridge)", "TaskCompleted()"]
+    assert res.steps[3].history == ["MoveForward()", "Observe()", "Navigate(Fridge)"]
+    assert (res.n_echo_differs, res.n_matched_objects, res.n_empty_episodes) == (4, 0, 0)
+
+
+def test_episode_with_no_executed_action_has_no_steps(tmp_path: Path) -> None:
+    def said(text: str) -> dict[str, str]:
+        return {"role": "assistant", "content": text}
+
+    recs = [
+        # Every action rejected with <|feedback|>; the fourth identical one ends the episode unanswered.
+        _transcript(*[t for _ in range(3) for t in (_asst("", "pickup Mug"), _feedback("pickup Mug"))],
+                    _asst("", "pickup Mug")),
+        # Three outputs naming no action, each answered by the illegal-action prompt; the fourth unanswered.
+        _transcript(said("hmm"), _illegal(), said("let me think"), _illegal(), said("I am lost"), _illegal(),
+                    said("still lost")),
+        # One turn, never answered.
+        _transcript(_asst("", "navigate to Fridge")),
+        _transcript(_asst("", "observe"), _echo("observe"), _asst("", "end")),
+    ]
+    recs[2]["step_meta"] = []
+    path = _write(tmp_path, recs)
+    res = read_embodied_reasoner(path)
+    assert [(s.episode_id, s.action, s.step) for s in res.steps] == [("3", "Observe()", 0), ("3", "TaskCompleted()", 1)]
+    assert (res.n_records, res.n_skipped, res.n_empty_episodes, res.errors) == (4, 0, 3, [])
+    assert (res.n_failed_actions, res.n_illegal_actions, res.n_unanswered) == (6, 3, 3)
+    report = validate_file(path)
+    assert report.ok and (report.n_bad_records, report.n_steps, report.counts.n_empty_episodes) == (0, 2, 3)
+    assert "; 2 steps; 6 failed actions (3 <|feedback|>, 3 illegal-action prompts), 3 episodes with no executed " \
+        "action, 0 echoed" in report.summary()
+
+
+def test_mixed_log_set_converts_to_the_steps_er_executed(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # mixed.json: a normal episode, two with no executed action and one whose actions the evaluator
+    # corrected; the strict reader gives exactly the actions its trajectory executed (init aside), and
+    # the final ``end`` the evaluator stops on.
+    res = read_embodied_reasoner(MIXED)
+    for episode in _transcript_script().mixed_episodes():
+        executed = [parse_action(f"{t['action']} {t['object'] or ''}").text
+                    for t in episode.trajectory if t["success"] == 1 and t["action"] != "init"]
+        if episode.messages[-1]["content"].endswith("<DecisionMaking>end</DecisionMaking>"):
+            executed.append("TaskCompleted()")
+        assert [s.action for s in res.steps if s.episode_id == episode.rid] == executed, episode.rid
+    assert [s.action for s in res.steps if s.episode_id == "mixed_matcher_corrected"] == [
+        "MoveForward()", "Observe()", "Navigate(Sink)", "Navigate(Fridge)", "TaskCompleted()"]
+    counts = ("6 failed actions (3 <|feedback|>, 3 illegal-action prompts), 2 episodes with no executed action, "
+              "4 echoed actions differing from the assistant's text, 2 unanswered last turns, "
+              "0 objects resolved by the matcher")
+    out = tmp_path / "s.jsonl"
+    assert cli_main(["data", "convert", "--format", "embodied-reasoner", str(MIXED), "--out", str(out)]) == 0
+    assert f"{MIXED}: 4 records -> 11 steps in {out}; {counts}; 0 records skipped" in capsys.readouterr().out
+    assert cli_main(["data", "validate", str(MIXED)]) == 0
+    assert f"ok: {MIXED} (embodied-reasoner): 4 records, 0 bad; 13 images, 0 unreadable; 11 steps; {counts}" \
+        in capsys.readouterr().out
+
+
+# sha256 of what the shipped Embodied-Reasoner assets convert to (steps as JSON, image paths relative to
+# tests/assets), taken before the reader learned empty episodes and echoes that win over any text
+# (issue 32): data that converted then converts byte for byte the same.
+PINNED_CONVERSION = "641951dd52bbbdb76ce0eaf680396363f2a12079b634be9493ccb9401130aa37"
+
+
+def test_conversion_of_shipped_data_is_pinned() -> None:
+    digest = hashlib.sha256()
+    sizes = []
+    for name, on_error in (("er_sample/train.json", "raise"), ("er_transcripts/transcripts.json", "skip"),
+                           ("er_transcripts/result.json", "raise")):
+        steps = read_embodied_reasoner(ASSETS / name, on_error=on_error).steps
+        sizes.append(len(steps))
+        for s in steps:
+            d = s.to_dict()
+            d["images"] = [str(Path(p).relative_to(ASSETS.resolve())) for p in d["images"]]
+            digest.update((json.dumps(d, sort_keys=True) + "\n").encode())
+    assert sizes == [232, 17, 3]
+    assert digest.hexdigest() == PINNED_CONVERSION
 
 
 def test_step_meta_skips_unanswered_turns(tmp_path: Path) -> None:

@@ -29,10 +29,15 @@ Conversion rules (see DESIGN.md, section 3):
   (``n_unanswered``), not parsed.
 - A user turn after an executed action echoes what the evaluator really executed
   (``After executing your previous "navigate to CounterTop", ...``); the echoed action is the
-  step's action, whatever the assistant wrote (``navigate to the kitchen counter``,
-  ``navigate to shelf24``), as long as it has the same verb (a different verb is an error). An
-  echo that is not the assistant's ``<DecisionMaking>`` text, character for character (spaces
-  trimmed), is counted (``n_echo_differs``).
+  step's action, whatever the assistant wrote: another object (``navigate to the kitchen counter``,
+  ``navigate to shelf24``), no svll verb at all, or another verb (the evaluator reads the *first*
+  ``<DecisionMaking>`` span, case-sensitive, svll the last, any case: ``<DecisionMaking>move
+  forward</DecisionMaking> or <decisionmaking>turn left</decisionmaking>`` ran ``move forward``).
+  An echo that is not the assistant's ``<DecisionMaking>`` text, character for character (spaces
+  trimmed), is counted (``n_echo_differs``); an echo svll cannot parse is an error.
+- A record none of whose assistant turns executed (each answered by ``<|feedback|>`` or the
+  illegal-action prompt, the last one unanswered: a failed episode) converts to no steps and is
+  counted (``n_empty_episodes``); a record with no assistant turn at all is an error.
 - Without an echo, the action is read by svll's parser (object types exact, case-insensitive,
   close match); an object it cannot name is resolved as the evaluator's matcher would
   (:func:`svll.actions.match_er_object`) among the record's *room objects* (counted,
@@ -123,6 +128,7 @@ class RecordCounts:
         n_unanswered: last assistant turns never answered and not ``end`` (the episode hit its limit).
         n_echo_differs: steps whose echoed action is not the assistant's ``<DecisionMaking>`` text.
         n_matched_objects: steps without an echo whose object the evaluator's matcher resolved.
+        n_empty_episodes: records with assistant turns none of which is a step (no executed action).
     """
 
     n_failed_actions: int = 0
@@ -130,6 +136,7 @@ class RecordCounts:
     n_unanswered: int = 0
     n_echo_differs: int = 0
     n_matched_objects: int = 0
+    n_empty_episodes: int = 0
 
     @property
     def n_feedback_actions(self) -> int:
@@ -143,14 +150,16 @@ class RecordCounts:
         self.n_unanswered += other.n_unanswered
         self.n_echo_differs += other.n_echo_differs
         self.n_matched_objects += other.n_matched_objects
+        self.n_empty_episodes += other.n_empty_episodes
 
     def summary(self) -> str:
         """The counts in words, e.g. for the CLI."""
         return (
             f"{self.n_failed_actions} failed actions ({self.n_feedback_actions} <|feedback|>, "
-            f"{self.n_illegal_actions} illegal-action prompts), {self.n_unanswered} unanswered last turns, "
+            f"{self.n_illegal_actions} illegal-action prompts), "
+            f"{self.n_empty_episodes} episodes with no executed action, "
             f"{self.n_echo_differs} echoed actions differing from the assistant's text, "
-            f"{self.n_matched_objects} objects resolved by the matcher"
+            f"{self.n_unanswered} unanswered last turns, {self.n_matched_objects} objects resolved by the matcher"
         )
 
 
@@ -304,7 +313,8 @@ def convert_record(
 
     Returns:
         ``(steps, counts)``: the counts of its turns that are not steps, echoes that differ and
-        objects the matcher resolved.
+        objects the matcher resolved. A record with no executed action has no steps
+        (``counts.n_empty_episodes == 1``).
 
     Raises:
         DataError: naming the offending field (``file`` and ``record`` are left to the caller).
@@ -360,6 +370,8 @@ def convert_record(
         raise _err("empty conversation: no user turn", "messages")
     task = _extract_task(messages[first_user]["content"], first_user)
     episode_id = _episode_id(rec, index)
+    if not any(m["role"] == "assistant" for m in messages):
+        raise _err("no assistant turn: the conversation has no action to convert", "messages")
 
     counts = RecordCounts()
     steps: list[Step] = []
@@ -396,8 +408,7 @@ def convert_record(
             )
         )
         history.append(action.text)
-    if not steps:
-        raise _err("empty episode: no successful assistant turn", "messages")
+    counts.n_empty_episodes += not steps
     _merge_step_meta(rec, steps)
     _mark_failed(steps)
     return steps, counts
@@ -509,18 +520,11 @@ def _step_action(
     thought = content[: span.start()].strip() or None
     echo = _echo(messages, k)
     if echo is not None:
-        where = f"messages[{k + 1}].content"
+        # What the evaluator executed, whatever the assistant wrote (see the module's rules).
         try:
             executed = parse_action(echo)
         except ActionParseError as exc:
-            raise _err(f"bad echoed action {echo!r}: {exc}", where) from None
-        verb = _er_verb(body)
-        if verb is None:
-            raise _err(
-                f"bad action {body!r}: no action verb, yet the next turn echoes {echo!r}", f"messages[{k}].content"
-            )
-        if verb != executed.verb:
-            raise _err(f"echoes {echo!r}, not the action of the assistant turn before it ({body!r})", where)
+            raise _err(f"bad echoed action {echo!r}: {exc}", f"messages[{k + 1}].content") from None
         counts.n_echo_differs += echo != body
         return executed, thought
     try:

@@ -5,8 +5,9 @@ collects one :class:`~svll.errors.DataError` per bad record (the first thing wro
 per bad image, with counts, so a user fixes a 64k-record file in one pass. It knows three formats:
 
 - an Embodied-Reasoner training file or evaluator transcripts (``.json``: a list of
-  ``{"messages", "images"}`` records), through the very reader training uses, with its counts of
-  failed actions, unanswered last turns, echoes that differ and objects the matcher resolved;
+  ``{"messages", "images"}`` records), through the very reader training uses, with its steps and
+  its counts of failed actions by kind, episodes with no executed action, echoes that differ from
+  the assistant's text, unanswered last turns and objects the matcher resolved;
 - step records (``.jsonl`` whose records have an ``action``);
 - preference pairs (``.jsonl`` whose records have ``chosen``).
 
@@ -112,7 +113,8 @@ class ValidationReport:
         n_images: image references checked.
         n_bad_images: image references that could not be read.
         errors: every problem found, each naming the file, the 0-based record and the field.
-        counts: for Embodied-Reasoner files, the turn counts of the records without a problem.
+        n_steps: for Embodied-Reasoner files, the steps of the records that convert.
+        counts: for Embodied-Reasoner files, the turn counts of the records that convert.
     """
 
     path: str
@@ -122,6 +124,7 @@ class ValidationReport:
     n_images: int = 0
     n_bad_images: int = 0
     errors: list[DataError] = field(default_factory=list)
+    n_steps: int = 0
     counts: RecordCounts = field(default_factory=RecordCounts)
 
     @property
@@ -135,7 +138,9 @@ class ValidationReport:
             f"{self.path} ({self.format}): {self.n_records} records, {self.n_bad_records} bad; "
             f"{self.n_images} images, {self.n_bad_images} unreadable"
         )
-        return line + f"; {self.counts.summary()}" if self.format == "embodied-reasoner" else line
+        if self.format != "embodied-reasoner":
+            return line
+        return line + f"; {self.n_steps} steps; {self.counts.summary()}"
 
 
 def _check_images(
@@ -193,11 +198,12 @@ def _validate_er(path: Path, report: ValidationReport, image_root: Path, max_ima
     report.n_records = len(data)
     for i, rec in enumerate(data):
         try:
-            _, counts = convert_record(rec, i, image_root=image_root, check_images=False)
+            steps, counts = convert_record(rec, i, image_root=image_root, check_images=False)
         except DataError as exc:
             report.errors.append(DataError(exc.reason, file=str(path), record=i, field=exc.field))
             report.n_bad_records += 1
             continue
+        report.n_steps += len(steps)
         report.counts.add(counts)
         # Field names index the record's own "images" (or "trajectory") list, which is what the user edits.
         paths = [(str(image_root / p), where) for p, where in record_images(rec)[0]]
