@@ -121,12 +121,6 @@ def replace_block(page: str, body: str) -> str:
     return page[:start] + "\n" + body + page[end:]
 
 
-def generated_block(page: str) -> str:
-    """The text between the generated markers of ``page``."""
-    start, end = page.index(BEGIN) + len(BEGIN), page.index(END)
-    return page[start:end].removeprefix("\n")
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--write", action="store_true", help=f"update the generated block of {PAGE.relative_to(REPO)}")

@@ -13,7 +13,6 @@ from svll.actions import (
     VERBS,
     Action,
     from_embodied_reasoner,
-    normalize_object,
     parse_action,
     parse_action_lenient,
     to_embodied_reasoner,
@@ -178,15 +177,13 @@ def test_strict_rejects_non_string() -> None:
 
 
 def test_close_match_is_conservative() -> None:
-    assert normalize_object("Countertop") == "CounterTop"
-    assert normalize_object("counter top") == "CounterTop"
-    assert normalize_object("sink basin") == "SinkBasin"
-    assert normalize_object("Fridgee") == "Fridge"
+    for name, known in (("Countertop", "CounterTop"), ("counter top", "CounterTop"), ("sink basin", "SinkBasin"),
+                        ("Fridgee", "Fridge")):
+        assert parse_action(f"Navigate({name})") == Action("Navigate", known)
     # Short or distant names are not guessed.
-    assert normalize_object("Pat") is None
-    assert normalize_object("Table") is None
-    assert normalize_object("Spaceship") is None
-    assert normalize_object(3) is None  # type: ignore[arg-type]
+    for name in ("Pat", "Table", "Spaceship"):
+        with pytest.raises(ActionParseError, match="unknown object"):
+            parse_action(f"Navigate({name})")
 
 
 def test_known_objects_override() -> None:

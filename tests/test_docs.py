@@ -29,7 +29,7 @@ def test_configuration_page_is_generated_from_the_field_descriptions():
     gen = _load_generator()
     page = (REPO / "docs" / "configuration.md").read_text(encoding="utf-8")
     assert gen.BEGIN in page and gen.END in page, "docs/configuration.md lost its <!-- generated --> markers"
-    assert gen.generated_block(page) == gen.reference(), (
+    assert gen.replace_block(page, gen.reference()) == page, (
         f"docs/configuration.md is stale: regenerate it with `{gen.REGENERATE}`"
     )
 

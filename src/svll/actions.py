@@ -44,7 +44,6 @@ __all__ = [
     "er_key_actions",
     "from_embodied_reasoner",
     "match_er_object",
-    "normalize_object",
     "parse_action",
     "parse_action_lenient",
     "to_embodied_reasoner",
@@ -442,22 +441,6 @@ def from_embodied_reasoner(s: str, known_objects: Iterable[str] | None = None) -
     if action is None:
         raise ActionParseError(f"not an Embodied-Reasoner action: {body.strip()!r}")
     return action
-
-
-def normalize_object(name: str, known_objects: Iterable[str] | None = None) -> str | None:
-    """Map a free-form object name onto a known type (exact, case-insensitive, close match).
-
-    Args:
-        name: e.g. ``"counter top"``.
-        known_objects: the allowed types; defaults to :data:`OBJECT_TYPES`.
-
-    Returns:
-        The known type, or ``None`` when nothing matches closely enough.
-    """
-    if not isinstance(name, str):
-        return None
-    known, index = _object_index(known_objects)
-    return _resolve_object(name, known, index)
 
 
 # --- Embodied-Reasoner's object matcher ---------------------------------------------------------------

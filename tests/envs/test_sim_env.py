@@ -40,11 +40,11 @@ def test_invalid_and_failed_actions_change_nothing() -> None:
     env = SimEnv(render=False)
     env.reset(sim_task(0, "search"))
     key = env.oracle().state_key
-    full = env.simulation.state.full_key()
+    full = env.simulation.state.clone()
     for text in (None, "dance wildly", "Pick(Toilet)", "Navigate(Apple)", "Place(CounterTop)", "MoveForward()"):
         obs, info = env.step(text)
         assert not info.executable and not obs.executable and obs.feedback
-        assert info.state_key == key and env.simulation.state.full_key() == full
+        assert info.state_key == key and env.simulation.state == full
     _, info = env.step("<DecisionMaking>observe</DecisionMaking>")  # ER text parses too
     assert info.executable and info.action == "Observe()"
 

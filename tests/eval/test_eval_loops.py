@@ -37,7 +37,9 @@ def test_three_states_in_every_window_is_no_loop():
 def _run(script, *, stop_on_loop=False, k=4):
     task = make_task("pick", "Apple", task_id="loop")
     policy = ScriptedPolicy({"loop": script})
-    return run_episodes(policy, FakeEnv, [task], progress=False, loop_k=k, stop_on_loop=stop_on_loop)[0]
+    ep = run_episodes(policy, FakeEnv, [task], progress=False, loop_k=k, stop_on_loop=stop_on_loop)[0]
+    assert ep.loop_step == detect_loop(ep.state_keys, k) and ep.loop == (ep.loop_step is not None)  # one detector
+    return ep
 
 
 def test_open_close_oscillation_in_an_episode():

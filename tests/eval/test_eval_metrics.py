@@ -1,4 +1,4 @@
-"""Metric arithmetic by hand, intervals, key-action success, the results JSON and the report."""
+"""Metric arithmetic by hand, intervals, key actions, the results JSON and the report."""
 
 from __future__ import annotations
 
@@ -10,7 +10,6 @@ from svll.eval.episode_result import EpisodeResult
 from svll.eval.metrics import (
     METRICS,
     bootstrap_mean_interval,
-    er_key_action_success,
     key_actions_from_expert,
     summarize,
     wilson_interval,
@@ -89,22 +88,6 @@ def test_key_actions_leave_out_the_search():
     assert key_actions_from_expert(expert) == ["Open(Fridge)", "Pick(Apple)", "Close(Fridge)", "Open(Microwave)",
                                                "Place(Microwave)", "Close(Microwave)", "Toggle(Microwave)"]
     assert key_actions_from_expert(["Navigate(CounterTop)", "TaskCompleted()"]) == []
-
-
-def test_er_success_counts_key_actions_not_the_final_state():
-    keys = ["Pick(Apple)", "Place(Fridge)"]
-    ep = _ep("transport", ["Pick(Apple)", "Place(Fridge)", "Pick(Apple)", "Place(Sink)", "TaskCompleted()"],
-             [True] * 5, [None] * 5, success=False, expert=5, key_actions=keys)
-    assert er_key_action_success(ep)  # ER's success; SR says no (the Apple ended in the Sink)
-    ep.executable[1] = False
-    assert not er_key_action_success(ep)  # a failed Place is not executed
-    ep = _ep("transport", ["Pick(Apple)", "Place(Fridge)"], [True] * 2, [None] * 2, success=False, expert=3,
-             key_actions=keys)
-    assert not er_key_action_success(ep)  # never said end
-    search = _ep("search", ["Navigate(A)", "TaskCompleted()"], [True] * 2, [None] * 2, success=True, expert=2)
-    assert er_key_action_success(search)
-    search.goal_satisfied = False
-    assert not er_key_action_success(search)
 
 
 def test_results_json_shape_and_roundtrip(episodes, tmp_path):

@@ -2,7 +2,8 @@ import pytest
 import torch
 
 from svll.errors import DataError
-from svll.modeling.collate import IGNORE_INDEX, SFTCollator, StepEncoder, encode_prompts
+from svll.eval.offline import encode_prompt_batch
+from svll.modeling.collate import IGNORE_INDEX, SFTCollator, StepEncoder
 
 
 def test_labels_cover_only_the_action_and_end_of_turn(tiny, sample_steps):
@@ -38,7 +39,7 @@ def test_prompt_is_the_prefix_of_the_training_sequence(tiny, sample_steps):
 def test_generation_batch_is_left_padded(tiny, sample_steps):
     _, processor = tiny
     enc = StepEncoder(processor, history="full")
-    batch = encode_prompts(enc, [sample_steps[0], sample_steps[10]])
+    batch = encode_prompt_batch(enc, [sample_steps[0], sample_steps[10]])
     assert "labels" not in batch
     assert (batch["attention_mask"][:, -1] == 1).all()
 

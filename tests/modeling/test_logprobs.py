@@ -15,11 +15,12 @@ from svll.modeling.logprobs import (
     SEG_CHOSEN,
     SEG_PROMPT,
     SEG_REJECTED,
+    PairLogps,
     block_attention_mask,
     find_vl_model,
     packed_position_ids,
     shared_prompt_logps,
-    unshared_logps,
+    token_logps,
 )
 
 REPO = Path(__file__).resolve().parents[2]
@@ -40,6 +41,17 @@ def pairs(tmp_path_factory):
         replace(base[2], prompt=replace(base[2].prompt, history=[])),
         replace(base[6], prompt=replace(base[6].prompt, images=[str(wide)]), chosen="Observe()"),
     ]
+
+
+def unshared_logps(model, batch):
+    """The reference computation: trl's layout, ``[chosen rows; rejected rows]``, one full forward each
+    (``PreferenceCollator``'s batch; full logits): ``(chosen (B,), rejected (B,))`` sums."""
+    keys = ("input_ids", "attention_mask", "mm_token_type_ids", "pixel_values", "image_grid_thw")
+    outputs = model(**{k: v for k, v in batch.items() if k in keys}, use_cache=False)
+    completion_mask = batch["completion_mask"]
+    per_token = token_logps(outputs.logits[:, :-1], batch["input_ids"][:, 1:], completion_mask[:, 1:])
+    chosen, rejected = per_token.sum(1).chunk(2)
+    return PairLogps(chosen, rejected, outputs)
 
 
 @pytest.fixture(scope="module")

@@ -16,7 +16,7 @@ from svll.errors import DataError, SvllError
 from svll.sim.episode import make_instance, run_expert
 from svll.sim.generate import category_for_seed, generate_dataset
 from svll.sim.render import encode_png, render_views
-from svll.sim.splits import SPLIT_SIZE, split_of, split_seeds
+from svll.sim.splits import SPLIT_SIZE, split_seeds
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -99,14 +99,13 @@ def test_rerun_replaces_the_previous_images_only_after_the_new_data_is_in_place(
 def test_splits_never_share_seeds(tmp_path: Path) -> None:
     train, val, test = split_seeds("train", 0, SPLIT_SIZE), split_seeds("val", 0, 10), split_seeds("test", 5, 3)
     assert train[-1] < val[0] and val[-1] < test[0] and list(test) == [2 * SPLIT_SIZE + 5, 2 * SPLIT_SIZE + 6, 2 * SPLIT_SIZE + 7]
-    assert split_of(3) == "train" and split_of(val[0]) == "val" and split_of(test[0]) == "test"
     with pytest.raises(SvllError, match="do not fit"):
         split_seeds("train", SPLIT_SIZE - 5, 10)
     with pytest.raises(SvllError):
         split_seeds("eval", 0, 1)
     report = generate_dataset(tmp_path / "t", episodes=3, split="test", tasks_only=True, progress=False)
     tasks = read_sim_tasks(tmp_path / "t" / "tasks.jsonl")
-    assert report.seeds == (2 * SPLIT_SIZE, 2 * SPLIT_SIZE + 2) and all(split_of(t.seed) == "test" for t in tasks)
+    assert report.seeds == (2 * SPLIT_SIZE, 2 * SPLIT_SIZE + 2) and all(t.seed in split_seeds("test", 0, SPLIT_SIZE) for t in tasks)
     assert not (tmp_path / "t" / "train.json").exists()
 
 

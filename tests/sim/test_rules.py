@@ -58,7 +58,7 @@ def test_precondition_rejects_and_changes_nothing(place, changes, action, words)
     out = apply_action(scene, state, Action.from_text(action))
     assert not out.executed
     assert words in out.feedback, out.feedback
-    assert state == before and state.full_key() == before.full_key()
+    assert state == before  # every field, what the agent has seen included
 
 
 def test_effects() -> None:
@@ -83,12 +83,12 @@ def test_effects() -> None:
         assert check(state), text
 
 
-def test_state_key_ignores_knowledge_but_full_key_does_not() -> None:
+def test_state_key_ignores_knowledge_but_equality_does_not() -> None:
     scene, state = make_kitchen()
     before = state.clone()
     apply_action(scene, state, Action("Observe"))
     assert state.key() == before.key()
-    assert state.full_key() != before.full_key()
+    assert state != before
     clone = state.clone()
     clone.location["Mug"] = "Fridge"
     assert state.location["Mug"] == "CounterTop" and clone.key() != state.key()

@@ -12,6 +12,7 @@ from svll.sim.catalogue import FIXTURES, OBJECTS, RECEPTACLES, SIM_TYPES
 from svll.sim.episode import make_instance, run_expert
 from svll.sim.render import encode_png, render_views
 from svll.sim.tasks import CATEGORIES
+from svll.sim.world import SimState
 
 _FINGERPRINT = """
 import hashlib, json
@@ -30,11 +31,11 @@ print(h.hexdigest())
 """
 
 
-def _episode_digest(seed: int, category: str) -> tuple[str, list[str], bytes]:
+def _episode_digest(seed: int, category: str) -> tuple[str, SimState, list[str], bytes]:
     inst = make_instance(seed, category)
     ep = run_expert(inst, perturb_rate=0.3)
     frames = b"".join(encode_png(img) for s in ep.steps for img in render_views(s.views))
-    return json.dumps(inst.scene.to_dict()) + inst.start.full_key() + inst.task.instruction, ep.actions, frames
+    return json.dumps(inst.scene.to_dict()) + inst.task.instruction, inst.start, ep.actions, frames
 
 
 def test_same_seed_same_scene_episode_and_image_bytes() -> None:

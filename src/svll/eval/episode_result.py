@@ -38,8 +38,8 @@ class EpisodeResult:
         loop: a loop was detected (some window of ``K+1`` consecutive states holds at most two distinct ones).
         loop_step: the number of actions taken when the loop was first detected, or ``None``.
         er_success: Embodied-Reasoner's success: ``er_metrics["success"]`` (the runner fills both); an
-            episode read from an older file without ``er_metrics`` keeps the key-action approximation of
-            :func:`svll.eval.metrics.er_key_action_success`.
+            episode read from an older file without ``er_metrics`` keeps the key-action approximation that
+            older runners stored (:mod:`svll.eval.metrics`).
         key_actions: the task's key actions (the interactions Embodied-Reasoner's success counts).
         end_reason: one of :data:`END_REASONS`.
         er_metrics: Embodied-Reasoner's own metric of the episode (:func:`svll.eval.er_metric.er_metric`:

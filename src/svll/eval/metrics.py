@@ -1,4 +1,4 @@
-"""The five closed-loop metrics of DESIGN §7, Embodied-Reasoner's key-action success, and their intervals.
+"""The five closed-loop metrics of DESIGN §7, Embodied-Reasoner's success, and their intervals.
 
 Each metric is a small named unit: a function of the episode records (:class:`EpisodeResult`) that
 returns an :class:`Estimate` (value, 95% interval, N and what N counts). For episode ``i``, ``S_i`` is
@@ -41,7 +41,8 @@ accepted one), and of every other end reason: where a failing policy goes wrong.
 **Embodied-Reasoner's success** (``er_success``, for comparison with ER's "success"): ER's own
 ``metric()`` of the episode (:mod:`svll.eval.er_metric`) wherever the episode carries ``er_metrics``,
 which the runner records for every episode under both protocols. Only an episode without them (a
-results file written before they existed) falls back to the key-action approximation below: every key
+results file written before they existed) counts the ``er_success`` stored with it, the key-action
+approximation of older runners: every key
 action executed (as a multiset, order ignored; navigation, observation and moving forward not counted)
 and the episode ended with ``end``, a search task's ``end`` counting only when the target is at the
 agent's location. Its key actions are the task spec's ``key_actions`` when it lists them, else the
@@ -72,7 +73,6 @@ __all__ = [
     "mcnemar_exact",
     "paired_bootstrap",
     "detect_loop",
-    "er_key_action_success",
     "er_metrics_summary",
     "er_success_rate",
     "episode_endings",
@@ -89,7 +89,6 @@ __all__ = [
     "violation_counts",
     "violation_rate",
     "wilson_interval",
-    "window_is_loop",
 ]
 
 Z95 = 1.959963984540054
@@ -217,11 +216,6 @@ def _proportion(k: int, n: int, unit: str) -> Estimate:
 # --- loops --------------------------------------------------------------------------------------
 
 
-def window_is_loop(states: Sequence[str]) -> bool:
-    """Whether one window of world states holds at most two distinct states."""
-    return len(set(states)) <= 2
-
-
 def detect_loop(state_keys: Sequence[str], k: int = DEFAULT_LOOP_K) -> int | None:
     """The first point at which some window of ``k + 1`` consecutive states holds at most two distinct ones.
 
@@ -232,16 +226,19 @@ def detect_loop(state_keys: Sequence[str], k: int = DEFAULT_LOOP_K) -> int | Non
     Returns:
         The number of actions taken when the loop is first complete (the window's last index), or ``None``.
         Oscillating between two states, or stalling in one, from state ``j`` on is detected at ``j + k``.
+
+    The closed-loop runner calls it after every step on the newest ``k + 1`` states (every earlier window
+    was checked at its own step), so an episode's ``loop_step`` is this over its ``state_keys``.
     """
     if k < 1:
         raise ValueError(f"loop window k must be >= 1, got {k}")
     for end in range(k, len(state_keys)):
-        if window_is_loop(state_keys[end - k : end + 1]):
+        if len(set(state_keys[end - k : end + 1])) <= 2:
             return end
     return None
 
 
-# --- key-action success -------------------------------------------------------------------------
+# --- key actions --------------------------------------------------------------------------------
 
 
 def _verb(action: str) -> str:
@@ -268,22 +265,6 @@ def key_actions_from_expert(expert_actions: Sequence[str]) -> list[str]:
         else:
             visit.append(action)
     return keys
-
-
-def er_key_action_success(episode: EpisodeResult) -> bool:
-    """Embodied-Reasoner's success for one episode: every key action executed (as a multiset), then ``end``.
-
-    A task without key actions (search) also needs the goal to hold when the episode ends.
-    """
-    if not episode.actions or episode.actions[-1] != _TERMINATE:
-        return False
-    remaining = Counter(episode.key_actions)
-    for action, ok in zip(episode.actions, episode.executable):
-        if ok and action is not None and remaining[action] > 0:
-            remaining[action] -= 1
-    if sum(remaining.values()) > 0:
-        return False
-    return bool(episode.key_actions) or episode.goal_satisfied
 
 
 # --- the metrics --------------------------------------------------------------------------------
@@ -335,7 +316,8 @@ def _premature(e: EpisodeResult) -> bool:
 
 def er_success_rate(episodes: Sequence[EpisodeResult]) -> Estimate:
     """Embodied-Reasoner's success rate (reported beside SR, for comparison): ER's own ``metric()`` where an
-    episode carries it (``er_metrics``), else the key-action approximation (``er_success``)."""
+    episode carries it (``er_metrics``), else the ``er_success`` stored with it (older runners' key-action
+    approximation)."""
     k = sum(bool(e.er_metrics["success"]) if e.er_metrics is not None else e.er_success for e in episodes)
     return _proportion(k, len(episodes), "episodes")
 

@@ -46,8 +46,9 @@ class ActionPredictions:
 def encode_prompt_batch(encoder: StepEncoder, steps: list[Step]) -> dict[str, torch.Tensor]:
     """A left-padded batch of prompts for ``generate``, from one processor call.
 
-    Equal, tensor for tensor, to :func:`svll.modeling.collate.encode_prompts` (which calls the processor
-    once per prompt; tests hold the two together), and several times faster for a batch.
+    Equal, tensor for tensor, to each prompt encoded alone as training encodes it
+    (:meth:`~svll.modeling.collate.StepEncoder.encode_prompt`, one processor call each) and left-padded
+    (tests hold the two together), and several times faster for a batch.
 
     Returns:
         ``input_ids``, ``attention_mask``, ``mm_token_type_ids``: ``(B, L_max)``; ``pixel_values``:

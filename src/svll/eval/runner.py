@@ -61,7 +61,7 @@ from svll.eval.er_protocol import (
     er_task_type,
     svll_to_er,
 )
-from svll.eval.metrics import DEFAULT_LOOP_K, key_actions_from_expert, window_is_loop
+from svll.eval.metrics import DEFAULT_LOOP_K, detect_loop, key_actions_from_expert
 from svll.eval.policies.base import Policy, PolicyInput
 from svll.eval.violations import classify_violation
 from svll.progress import progress_bar
@@ -190,6 +190,16 @@ def _remember(live: _Live, action: str | None, executed: bool, history_actions: 
         live.history.append(action)
 
 
+def _note_loop(ep: EpisodeResult, loop_k: int) -> None:
+    """Flag the episode's first loop at the step that completes it (:func:`~svll.eval.metrics.detect_loop`).
+
+    Called after every step, so each earlier window was checked at its own step: only the newest
+    ``loop_k + 1`` states can complete a loop now, and the detector runs over those alone.
+    """
+    if not ep.loop and detect_loop(ep.state_keys[-(loop_k + 1) :], loop_k) is not None:
+        ep.loop, ep.loop_step = True, ep.steps
+
+
 def _advance(live: _Live, text: str, loop_k: int, stop_on_loop: bool, history_actions: str) -> None:
     """Apply one policy output to a live episode and record the step."""
     env, ep = live.env, live.result
@@ -204,8 +214,7 @@ def _advance(live: _Live, text: str, loop_k: int, stop_on_loop: bool, history_ac
     ep.state_keys.append(info.state_key)
     _remember(live, action, ep.executable[-1], history_actions)
     _paper_er_step(live, action, ep.executable[-1])
-    if not ep.loop and len(ep.state_keys) > loop_k and window_is_loop(ep.state_keys[-(loop_k + 1) :]):
-        ep.loop, ep.loop_step = True, ep.steps
+    _note_loop(ep, loop_k)
     live.observation = observation
     live.oracle = env.oracle()
     if info.done or action == _TERMINATE:
@@ -238,8 +247,7 @@ def _record(live: _Live, text: str, action: str | None, executed: bool, violatio
     ep.violations.append(violation)
     ep.state_keys.append(state_key)
     _remember(live, action, executed, history_actions)
-    if not ep.loop and len(ep.state_keys) > loop_k and window_is_loop(ep.state_keys[-(loop_k + 1) :]):
-        ep.loop, ep.loop_step = True, ep.steps
+    _note_loop(ep, loop_k)
 
 
 def _advance_er(live: _Live, text: str, loop_k: int, history_actions: str) -> None:

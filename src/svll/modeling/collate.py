@@ -544,17 +544,3 @@ def _stack_right(rows: list[torch.Tensor], value: int) -> torch.Tensor:
     for i, r in enumerate(rows):
         out[i, : r.numel()] = r
     return out
-
-
-def encode_prompts(encoder: StepEncoder, steps: list[Step]) -> dict[str, torch.Tensor]:
-    """A left-padded batch of prompts for ``generate`` (no targets, no labels)."""
-    encoded = []
-    for s in steps:
-        p = encoder.encode_prompt(s)
-        ids = p["input_ids"][0]
-        mm = p.get("mm_token_type_ids")
-        mm = mm[0] if mm is not None else (ids == encoder.processor.image_token_id).long()
-        encoded.append(EncodedStep(ids, ids, mm, p["pixel_values"], p["image_grid_thw"], ids.numel()))
-    return pad_batch(
-        encoded, pad_token_id=encoder.processor.tokenizer.pad_token_id, padding_side="left", with_labels=False
-    )

@@ -212,33 +212,6 @@ def shared_prompt_logps(
     return PairLogps(per_token[:, :n_chosen].sum(1), per_token[:, n_chosen:].sum(1), outputs)
 
 
-def unshared_logps(model: nn.Module, batch: dict[str, Any], *, image_embeds: list[torch.Tensor] | None = None) -> PairLogps:
-    """The reference computation: trl's layout, ``[chosen rows; rejected rows]``, one full forward each.
-
-    Args:
-        model: a causal LM.
-        batch: ``svll.modeling.collate.PreferenceCollator``'s output: ``input_ids``, ``attention_mask``,
-            ``completion_mask``, ``mm_token_type_ids`` ``(2B, L)``, ``pixel_values``, ``image_grid_thw``.
-        image_embeds: the ``2B`` rows' image embeddings, in ``image_grid_thw`` order (optional).
-
-    Returns:
-        :class:`PairLogps` with ``(B,)`` sums (full logits, computed in fp32).
-    """
-    completion_mask = batch["completion_mask"]
-    kwargs = {
-        k: v
-        for k, v in batch.items()
-        if k in ("input_ids", "attention_mask", "mm_token_type_ids", "pixel_values", "image_grid_thw")
-    }
-    if image_embeds is not None:
-        kwargs.pop("pixel_values", None)
-        kwargs["mm_encoder_outputs"] = image_encoder_outputs(image_embeds)
-    outputs = model(**kwargs, use_cache=False)
-    per_token = token_logps(outputs.logits[:, :-1], batch["input_ids"][:, 1:], completion_mask[:, 1:])
-    chosen, rejected = per_token.sum(1).chunk(2)
-    return PairLogps(chosen, rejected, outputs)
-
-
 __all__ = [
     "BLOCK_MASK_KERNELS",
     "SEG_CHOSEN",
@@ -254,5 +227,4 @@ __all__ = [
     "shared_prompt_logps",
     "supports_shared_prompt",
     "token_logps",
-    "unshared_logps",
 ]

@@ -39,7 +39,7 @@ from svll.sim.generate import (
 from svll.sim.render import encode_png, render_view, render_views
 from svll.sim.rules import Outcome, apply_action, check_action
 from svll.sim.scenes import Instance, sample_instance
-from svll.sim.splits import SPLIT_SIZE, SPLITS, split_of, split_seeds
+from svll.sim.splits import SPLIT_SIZE, SPLITS, split_seeds
 from svll.sim.tasks import CATEGORIES, STEP_LIMITS, SUBTYPES, Atom, Task
 from svll.sim.views import ItemView, ReceptacleView, View, current_views
 from svll.sim.world import Scene, SimError, SimState
@@ -87,7 +87,6 @@ __all__ = [
     "render_views",
     "run_expert",
     "sample_instance",
-    "split_of",
     "split_seeds",
     "task_line",
 ]

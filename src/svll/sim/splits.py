@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from svll.errors import SvllError
 
-__all__ = ["SPLITS", "SPLIT_SIZE", "split_of", "split_seeds"]
+__all__ = ["SPLITS", "SPLIT_SIZE", "split_seeds"]
 
 SPLIT_SIZE = 1_000_000
 """Seeds per split."""
@@ -42,15 +42,3 @@ def split_seeds(split: str, start: int, count: int) -> range:
         )
     base = SPLITS[split]
     return range(base + start, base + start + count)
-
-
-def split_of(seed: int) -> str:
-    """The split that owns ``seed``.
-
-    Raises:
-        SvllError: the seed is negative or beyond the last split.
-    """
-    for name, base in SPLITS.items():
-        if base <= seed < base + SPLIT_SIZE:
-            return name
-    raise SvllError(f"seed {seed} belongs to no split (0..{len(SPLITS) * SPLIT_SIZE - 1})")

@@ -101,12 +101,6 @@ def _bearing(agent: Mapping[str, Any] | None, obj: Mapping[str, Any]) -> tuple[f
     return (math.degrees(math.atan2(dx, dz)) - yaw) % 360.0, math.hypot(dx, dz)
 
 
-def _sector_of(angle: float) -> int:
-    if angle >= 315.0 or angle < 45.0:
-        return ENTRANCE_SECTOR
-    return {1: 3, 2: 2, 3: 1}[int((angle - 45.0) // 90.0) + 1]  # 45-135 right, 135-225 back, 225-315 left
-
-
 def _angle_gap(a: float, b: float) -> float:
     d = abs(a - b) % 360.0
     return min(d, 360.0 - d)

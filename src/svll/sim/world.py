@@ -142,12 +142,6 @@ class SimState:
         """
         return _digest(self.world_dict())
 
-    def full_key(self) -> str:
-        """A stable hash of every field (physical state and what the agent has seen)."""
-        d = self.world_dict()
-        d.update(seen=sorted(self.seen), frame=self.frame)
-        return _digest(d)
-
     def visible_at(self, receptacle: str) -> tuple[str, ...]:
         """Pickupable objects at ``receptacle`` that can be seen there (door open or none), sorted;
         objects inside a container object there count when the container is open (or has no lid)."""
