@@ -17,7 +17,7 @@ from svll.actions import (
     parse_action_lenient,
     to_embodied_reasoner,
 )
-from svll.errors import ActionParseError
+from svll.errors import ActionParseError, ActionTypeError
 
 ARG_VERBS = [v for v in VERBS if v not in NO_ARG_VERBS]
 
@@ -97,8 +97,23 @@ def test_lenient_never_raises_on_text(s: str) -> None:
 
 @given(st.one_of(st.none(), st.integers(), st.floats(), st.binary(), st.lists(st.text()),
                  st.dictionaries(st.text(), st.integers())))
-def test_lenient_never_raises_on_objects(x: object) -> None:
-    assert parse_action_lenient(x) is None
+def test_lenient_refuses_what_is_not_text(x: object) -> None:
+    # a non-string (e.g. a policy's output) is an error naming the type, never an invalid action
+    with pytest.raises(ActionTypeError, match=f"must be a string, got {type(x).__name__}"):
+        parse_action_lenient(x)  # type: ignore[arg-type]
+
+
+def test_lenient_turns_only_parse_errors_into_none(monkeypatch: pytest.MonkeyPatch) -> None:
+    import svll.actions
+
+    assert parse_action_lenient("fly to the moon") is None  # the parser's own error: no action
+
+    def broken(*args: object) -> None:
+        raise RuntimeError("a bug in the parser")
+
+    monkeypatch.setattr(svll.actions, "_parse_canonical", broken)
+    with pytest.raises(RuntimeError, match="a bug in the parser"):  # any other exception propagates
+        parse_action_lenient("Navigate(CounterTop)")
 
 
 @given(st.text(alphabet="<>/()DecisionMakingnavigatetoputinend |feedback", max_size=60))

@@ -58,7 +58,8 @@ def varied_tiny(reweighted_tiny):
 
 
 class Stub:
-    """A fast policy: answers ``Navigate(<first known object>)``; records each batch; can fail or dawdle."""
+    """A fast policy: answers ``Navigate(<first known object>)``; records each batch; can fail, dawdle, or
+    answer ``None`` (not text) to the task ``no text``."""
 
     uses_oracle = False
 
@@ -71,7 +72,7 @@ class Stub:
         time.sleep(self.delay)
         if any(inp.task == "boom" for inp in inputs):
             raise RuntimeError("the model fell over")
-        return [f"Navigate({inp.known_objects[0]})" for inp in inputs]
+        return [None if inp.task == "no text" else f"Navigate({inp.known_objects[0]})" for inp in inputs]
 
 
 def _png(size=(16, 16), colour=(200, 30, 30)) -> str:
@@ -226,6 +227,13 @@ def test_bad_requests_get_4xx_and_the_server_keeps_serving(stub_server):
     # a policy failure is a 500, and the next request is served
     status, payload = _request(url, "POST", "/v1/plan", {**ok, "task": "boom"})
     assert status == 500 and "fell over" in payload["error"]["message"]
+    # a non-string output is the policy's error, never an empty action: a 500 naming the policy and the type
+    for path, body in [("/v1/plan", {**ok, "task": "no text"}), ("/v1/chat/completions", {"messages": [
+            {"role": "user", "content": [{"type": "image_url", "image_url": {"url": _png()}},
+                                         {"type": "text", "text": "Task: no text\nWhat is your next action?"}]}]})]:
+        status, payload = _request(url, "POST", path, body)
+        assert status == 500, (path, payload)
+        assert "policy 'stub' returned a NoneType, not an action text" in payload["error"]["message"]
     status, body = _request(url, "POST", "/v1/plan", ok)
     assert status == 200 and body == {"action": "Navigate(CounterTop)", "executable_format": True,
                                       "raw": "Navigate(CounterTop)", "model": "stub"}

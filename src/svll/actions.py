@@ -10,8 +10,9 @@ Two parsers read model output or data:
 
 - :func:`parse_action` is strict: it raises :class:`~svll.errors.ActionParseError` naming what
   is wrong (no action found, unknown verb, wrong number of arguments, unknown object).
-- :func:`parse_action_lenient` never raises, whatever it is given, and returns ``None`` where
-  the text holds no valid action; inside an episode that is an invalid action.
+- :func:`parse_action_lenient` returns ``None`` where the text holds no valid action (the strict
+  parser's error); inside an episode that is an invalid action. A value that is not a string is
+  an :class:`~svll.errors.ActionTypeError`, and any other exception propagates.
 
 Both accept the canonical form and Embodied-Reasoner phrases in any case and spacing, with text
 around the action; when a ``<DecisionMaking>...</DecisionMaking>`` span is present, its content
@@ -29,7 +30,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal, get_args
 
-from svll.errors import ActionParseError, DataError
+from svll.errors import ActionParseError, ActionTypeError, DataError
 
 __all__ = [
     "ACTION_VERBS_HELP",
@@ -387,21 +388,28 @@ def parse_action(text: str, known_objects: Iterable[str] | None = None) -> Actio
     return action
 
 
-def parse_action_lenient(text: object, known_objects: Iterable[str] | None = None) -> Action | None:
-    """Parse like :func:`parse_action` but never raise.
+def parse_action_lenient(text: str, known_objects: Iterable[str] | None = None) -> Action | None:
+    """Parse like :func:`parse_action`, but a text holding no valid action is ``None`` (an invalid action).
+
+    Only the parser's own :class:`~svll.errors.ActionParseError` becomes ``None``; any other exception
+    (a bug) propagates.
 
     Args:
-        text: anything; only a string can hold an action.
+        text: the action text (e.g. a policy's output).
         known_objects: the allowed argument types; defaults to :data:`OBJECT_TYPES`.
 
     Returns:
-        The action, or ``None`` when ``text`` holds no valid action (an invalid action).
+        The action, or ``None`` when ``text`` holds no valid action.
+
+    Raises:
+        ActionTypeError: ``text`` is not a string (a non-string policy output is an error, not an
+            invalid action).
     """
     if not isinstance(text, str):
-        return None
+        raise ActionTypeError(f"action text must be a string, got {type(text).__name__}")
     try:
         return parse_action(text, known_objects)
-    except Exception:  # noqa: BLE001 - the lenient entry point must never raise
+    except ActionParseError:
         return None
 
 

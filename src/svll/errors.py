@@ -52,6 +52,15 @@ class ActionParseError(SvllError, ValueError):
     """A text could not be parsed as an action (strict entry point only)."""
 
 
+class ActionTypeError(SvllError, TypeError):
+    """A value given as action text is not a string (e.g. a policy's output): an error, never an invalid action."""
+
+
+class PolicyApiError(SvllError):
+    """A policy's backend failed a request after its retries (an HTTP error, a reply that is not a chat
+    completion with a message); the message names the request (model, endpoint, episode and step) and the reply."""
+
+
 class ModelLoadError(SvllError):
     """A model or processor could not be loaded from the given path or hub id."""
 

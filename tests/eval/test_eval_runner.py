@@ -6,6 +6,7 @@ import textwrap
 
 import pytest
 from eval_fakes import (  # noqa: F401 - fixtures
+    ErFakeEnv,
     FakeEnv,
     ScriptedPolicy,
     fake_tasks,
@@ -15,10 +16,11 @@ from eval_fakes import (  # noqa: F401 - fixtures
 )
 
 from svll.data.records import Step
-from svll.errors import SvllError
+from svll.errors import ActionTypeError, SvllError
 from svll.eval.metrics import summarize
 from svll.eval.policies import ExpertPolicy, PolicyOptions, RandomPolicy, build_policy
-from svll.eval.policies.base import PolicyInput
+from svll.eval.policies.base import InfraFailure, PolicyInput
+from svll.eval.results import build_results
 from svll.eval.runner import DEFAULT_STEP_LIMITS, run_episodes
 
 
@@ -101,6 +103,44 @@ def test_unparseable_output_is_not_executable_and_the_episode_goes_on():
     assert ep.state_keys[0] == ep.state_keys[1] == ep.state_keys[2]  # the world did not change
     assert ep.success and ep.steps == 5
     assert summarize([ep])["metrics"]["VAR"]["value"] == 3 / 5
+
+
+@pytest.mark.parametrize("output", [None, 3, b"Navigate(CounterTop)", ["Pick(Mug)"]])
+def test_a_non_string_output_is_an_error_naming_the_policy_and_the_type(output):
+    policy = ScriptedPolicy({"u": ["Navigate(CounterTop)", output]}, name="scripted-bad")
+    with pytest.raises(ActionTypeError, match=rf"policy 'scripted-bad' returned a {type(output).__name__}, not an "
+                                              r"action text \(a string\), for episode 'u' step 1"):
+        run_episodes(policy, FakeEnv, [make_task("pick", "Mug", task_id="u")], progress=False)
+
+
+def test_a_user_function_returning_a_non_string_is_an_error(tmp_path):
+    planner = tmp_path / "nothing.py"
+    planner.write_text("def plan(images, task, history):\n    return None\n")
+    with pytest.raises(ActionTypeError, match=r"nothing.py:plan' returned a NoneType"):
+        run_episodes(build_policy(f"{planner}:plan"), FakeEnv, [make_task("pick", "Mug", task_id="p")], progress=False)
+
+
+@pytest.mark.parametrize(("protocol", "env"), [("paper", FakeEnv), ("er", ErFakeEnv)])
+def test_an_infra_failure_ends_the_episode_unscored(protocol, env):
+    tasks = [make_task("pick", "Mug", task_id="ok"), make_task("pick", "Mug", task_id="down")]
+    scripts = {"ok": ["Navigate(CounterTop)", "Pick(Mug)", "TaskCompleted()"],
+               "down": ["Navigate(CounterTop)", InfraFailure("the endpoint is down"), "Pick(Mug)"]}
+    hooked = []
+    eps = run_episodes(ScriptedPolicy(scripts), env, tasks, progress=False, protocol=protocol,
+                       step_hook=lambda inp, oracle, text: hooked.append((inp.episode_id, inp.step)) or text)
+    ok, down = eps
+    assert ok.success and ok.infra_error is None and "infra_error" not in ok.to_dict()
+    assert down.end_reason == "infra_error" and down.infra_error == "the endpoint is down"
+    assert down.actions == ["Navigate(CounterTop)"] and not down.success  # the failed step is no action
+    assert ("down", 1) not in hooked and ("down", 0) in hooked
+    results = build_results(eps, policy="scripted", env="fake")
+    assert (results["n_episodes"], results["infra_errors"]) == (1, 1)
+    assert results["metrics"]["SR"]["value"] == 1.0 and results["n_actions"] == 3
+    assert [e["infra_error"] for e in results["errored_episodes"]] == ["the endpoint is down"]
+    from svll.eval.report import render_markdown
+
+    assert "Not scored: episodes that ended in an infrastructure error" in render_markdown([results])
+    assert "scripted: 1 (first: the endpoint is down)" in render_markdown([results])
 
 
 def test_step_limits_per_category_and_override():

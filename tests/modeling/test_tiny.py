@@ -130,3 +130,26 @@ def test_checkpoint_in_the_stock_layout_loads_without_torchvision(tiny_model_dir
     _, ours = load_model_and_processor(str(tiny_model_dir))
     msgs = [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": "Task: x"}]}]
     assert processor.apply_chat_template(msgs, tokenize=False) == ours.apply_chat_template(msgs, tokenize=False)
+
+
+def test_processor_fallback_is_logged_with_what_failed(tiny_model_dir, monkeypatch, caplog):
+    """The image-only fallback is never silent: a warning names the failure and what is used instead."""
+    import logging
+
+    import svll.modeling.loading as loading
+
+    with caplog.at_level(logging.WARNING, logger="svll.modeling.loading"):
+        assert isinstance(loading.load_processor(str(tiny_model_dir)), SvllQwen2_5_VLImageProcessor)
+    assert not caplog.records  # svll's own layout: AutoProcessor builds it, nothing to say
+
+    def broken(*args, **kwargs):
+        raise ValueError("a processor config transformers cannot read")
+
+    monkeypatch.setattr(loading.AutoProcessor, "from_pretrained", broken)
+    with caplog.at_level(logging.WARNING, logger="svll.modeling.loading"):
+        assert isinstance(loading.load_processor(str(tiny_model_dir)), SvllQwen2_5_VLImageProcessor)
+    [record] = caplog.records
+    message = record.getMessage()
+    assert record.levelno == logging.WARNING and str(tiny_model_dir) in message
+    assert "ValueError: a processor config transformers cannot read" in message
+    assert "using svll's SvllQwen2_5_VLImageProcessor" in message

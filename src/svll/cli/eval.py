@@ -8,7 +8,7 @@ import sys
 
 from svll.atomic import check_writable
 from svll.cli.common import add_field, config_from_args, image_size, leaf, out_file
-from svll.config.eval import EVAL_PROTOCOLS, EvalConfig
+from svll.config.eval import EVAL_PROTOCOLS, ON_API_ERROR, EvalConfig
 from svll.data.records import HISTORY_ACTIONS
 from svll.envs.base import OBSERVE_FRAMES
 from svll.errors import SvllError
@@ -76,6 +76,7 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
     add_field(p, "--timeout", f, type=float)
     add_field(p, "--retries", f, type=int)
     add_field(p, "--concurrency", f, type=int)
+    add_field(p, "--on-api-error", f, choices=list(ON_API_ERROR))
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(fn=run_eval)
 
@@ -94,8 +95,9 @@ def run_eval(args: argparse.Namespace) -> int:
     write_results(results, args.out)
     seconds = results["config"]["seconds"]
     head, _, metrics = result_line(results).partition(": ")
-    print(f"{head}: {results['n_episodes']} episodes in {seconds:.1f}s  {metrics}  (Embodied-Reasoner's success "
-          f"{100 * results['er_success']['value']:.1f}%, protocol {cfg.protocol}) -> {args.out}")
+    errored = f" (+{results['infra_errors']} infrastructure errors, not scored)" if results["infra_errors"] else ""
+    print(f"{head}: {results['n_episodes']} episodes{errored} in {seconds:.1f}s  {metrics}  (Embodied-Reasoner's "
+          f"success {100 * results['er_success']['value']:.1f}%, protocol {cfg.protocol}) -> {args.out}")
     if args.report:
         md, png = write_report([results], args.report)
         print(f"report: {md} (chart {png})")

@@ -14,7 +14,10 @@ from svll.config.overrides import Section
 from svll.data.records import HistoryActions
 from svll.envs.base import DEFAULT_OBSERVE_FRAMES, ObserveFrames
 
-__all__ = ["DEFAULT_PROTOCOL", "check_device", "EVAL_PROTOCOLS", "EvalConfig", "EvalLoopConfig", "EvalProtocol"]
+__all__ = [
+    "DEFAULT_ON_API_ERROR", "DEFAULT_PROTOCOL", "check_device", "EVAL_PROTOCOLS", "EvalConfig", "EvalLoopConfig",
+    "EvalProtocol", "ON_API_ERROR", "OnApiError",
+]
 
 EvalProtocol = Literal["paper", "er"]
 """``paper``: svll's loop and the paper's SR (default); ``er``: Embodied-Reasoner's evaluator loop."""
@@ -23,6 +26,15 @@ EVAL_PROTOCOLS: tuple[str, ...] = get_args(EvalProtocol)
 """The :data:`EvalProtocol` values, the default first."""
 
 DEFAULT_PROTOCOL: EvalProtocol = "paper"
+
+OnApiError = Literal["raise", "record"]
+"""What an ``openai`` request that still fails after its retries does: ``raise`` stops the run (default);
+``record`` ends that episode as an infrastructure error, counted apart and never scored."""
+
+ON_API_ERROR: tuple[str, ...] = get_args(OnApiError)
+"""The :data:`OnApiError` values, the default first."""
+
+DEFAULT_ON_API_ERROR: OnApiError = "raise"
 
 _DEVICE = re.compile(r"(cpu|cuda|mps|xpu|meta)(:\d+)?")
 
@@ -142,6 +154,11 @@ class EvalConfig(EvalLoopConfig):
     timeout: float = Field(60.0, gt=0, description="openai: seconds per request.")
     retries: int = Field(4, ge=0, description="openai: retries per request (exponential backoff).")
     concurrency: int = Field(8, ge=1, description="openai: requests in flight at once.")
+    on_api_error: OnApiError = Field(
+        DEFAULT_ON_API_ERROR, description="openai: a request that still fails after its retries (an HTTP error, a "
+        "reply that is not a chat completion with a message) stops the run (raise), or ends that episode as an "
+        "infrastructure error, counted apart in the results and never scored (record)."
+    )
 
     @field_validator("base_url")
     @classmethod

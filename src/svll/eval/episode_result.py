@@ -7,12 +7,16 @@ from typing import Any
 
 from svll.errors import DataError
 
-__all__ = ["END_REASONS", "EpisodeResult"]
+__all__ = ["END_REASONS", "INFRA_ERROR", "EpisodeResult"]
 
 END_REASONS: tuple[str, ...] = ("task_completed", "step_limit", "loop", "repeated_action", "no_progress")
 """Why an episode ended: the policy said ``TaskCompleted()``, the step limit, a detected loop, or (Embodied-
 Reasoner's protocol) the same action a fourth time in a row, or a third model call in a row after no
 executed step."""
+
+INFRA_ERROR = "infra_error"
+"""The end reason of an episode its policy's backend could not play on (an API request that failed after its
+retries, recorded under ``on_api_error="record"``): never scored, so not one of :data:`END_REASONS`."""
 
 
 @dataclass
@@ -41,11 +45,14 @@ class EpisodeResult:
             episode read from an older file without ``er_metrics`` keeps the key-action approximation that
             older runners stored (:mod:`svll.eval.metrics`).
         key_actions: the task's key actions (the interactions Embodied-Reasoner's success counts).
-        end_reason: one of :data:`END_REASONS`.
+        end_reason: one of :data:`END_REASONS`, or :data:`INFRA_ERROR`.
         er_metrics: Embodied-Reasoner's own metric of the episode (:func:`svll.eval.er_metric.er_metric`:
             ``success``, ``efficiency``, ``completeness``, ``key_actions_success``), or ``None``.
         er_trajectory: the episode as Embodied-Reasoner's evaluator records it (its ``trajectory``: one
             ``{"action", "object", "success", "legal_objects"}`` a step, ER's action names), or ``None``.
+        infra_error: what failed where the episode ended in an infrastructure error (:data:`INFRA_ERROR`: the
+            request and the reply), else ``None``; such an episode is never scored (left out of the JSON when
+            ``None``).
     """
 
     task_id: str
@@ -67,6 +74,7 @@ class EpisodeResult:
     end_reason: str = "step_limit"
     er_metrics: dict[str, float] | None = None
     er_trajectory: list[dict[str, Any]] | None = None
+    infra_error: str | None = None
 
     @property
     def steps(self) -> int:
@@ -76,6 +84,8 @@ class EpisodeResult:
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dict (``steps`` included for readers of the file)."""
         d = asdict(self)
+        if d["infra_error"] is None:
+            del d["infra_error"]
         d["steps"] = self.steps
         return d
 

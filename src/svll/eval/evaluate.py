@@ -41,7 +41,7 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True, pipeline_row: str | None
         mark_failed=cfg.mark_failed,
         free_decoding=cfg.free_decoding, blank_images=cfg.blank_images, max_new_tokens=cfg.max_new_tokens,
         device=cfg.device, dtype=cfg.dtype, base_url=cfg.base_url, api_key_env=cfg.api_key_env,
-        timeout=cfg.timeout, retries=cfg.retries, concurrency=cfg.concurrency,
+        timeout=cfg.timeout, retries=cfg.retries, concurrency=cfg.concurrency, on_api_error=cfg.on_api_error,
     ))
     limits = {**DEFAULT_STEP_LIMITS, **cfg.step_limits}
     start = time.perf_counter()
@@ -59,6 +59,7 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True, pipeline_row: str | None
         "max_history": getattr(policy, "max_history", cfg.max_history),
         **({"mark_failed": True} if getattr(policy, "mark_failed", cfg.mark_failed) else {}),  # absent: off
         "constrained_decoding": not cfg.free_decoding, "blank_images": cfg.blank_images, "seconds": round(seconds, 3),
+        **({"on_api_error": cfg.on_api_error} if cfg.on_api_error != "raise" else {}),  # absent: raise
     }
     if pipeline_row is not None:
         config = {k: v for k, v in config.items() if k not in _TASK_OVERRIDES}

@@ -109,6 +109,17 @@ def _imported_note(labels: Sequence[str]) -> str:
             f"{', '.join(labels)}, shown in Embodied-Reasoner's tables only.")
 
 
+def _infra_note(rows: Sequence[tuple[str, dict[str, Any]]]) -> str:
+    """Which runs lost episodes to infrastructure errors (not in N, never scored), each with its first error."""
+    parts = []
+    for label, run in rows:
+        first = next((e.get("infra_error") for e in run.get("errored_episodes", []) if e.get("infra_error")), None)
+        shown = "" if first is None else f" (first: {first if len(first) <= 200 else first[:197] + '...'})"
+        parts.append(f"{label}: {run['infra_errors']}{shown}")
+    return ("Not scored: episodes that ended in an infrastructure error (an API request that failed after its "
+            "retries, recorded with `--on-api-error record`), left out of N and every metric: " + "; ".join(parts) + ".")
+
+
 def render_markdown(runs: Sequence[dict[str, Any]], *, chart: str | None = None) -> str:
     """The report as Markdown.
 
@@ -130,6 +141,9 @@ def render_markdown(runs: Sequence[dict[str, Any]], *, chart: str | None = None)
         out += _metric_table(paper)
     if imported:
         out += ["", _imported_note(imported)]
+    errored = [(label, run) for label, run in zip(labels, runs) if run.get("infra_errors")]
+    if errored:
+        out += ["", _infra_note(errored)]
     if chart:
         out += ["", f"![metrics]({chart})"]
     out += ["", "## Success beside Embodied-Reasoner's success", ""]

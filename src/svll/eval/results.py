@@ -19,8 +19,15 @@ Schema (``"schema": "svll.eval.results/1"``)::
       "violations": {"invalid_navigation": 3, "repetitive_search": 5, "erroneous_navigation": 0,
                      "failure_to_terminate": 2},
       "per_category": {"search": {"n_episodes", "n_actions", "metrics", "er_success", "violations"}, ...},
-      "episodes": [EpisodeResult.to_dict(), ...]
+      "infra_errors": 0,                  # episodes ended by an infrastructure error, never scored
+      "episodes": [EpisodeResult.to_dict(), ...],   # the scored episodes
+      "errored_episodes": [...]           # those infrastructure errors, each with its "infra_error"
     }
+
+An episode that ended in an infrastructure error (``infra_error`` set: its policy's backend failed a request
+after its retries, recorded under ``on_api_error="record"``) is never the model's failure: it is left out of
+``n_episodes``, ``n_actions``, every metric, count and category, and listed in ``errored_episodes`` instead;
+``infra_errors`` counts them. Files written before these keys existed have none.
 
 A run imported from another evaluator's files (``svll import-er``: Embodied-Reasoner's ``result.json``)
 adds ``"imported": "embodied-reasoner"`` and a ``"note"``; its episodes recorded no world state, so its
@@ -40,7 +47,7 @@ from pathlib import Path
 from typing import Any
 
 from svll.atomic import atomic_write_json, write_with_fallback
-from svll.errors import DataError
+from svll.errors import DataError, SvllError
 from svll.eval.episode_result import EpisodeResult
 from svll.eval.metrics import METRICS, summarize
 
@@ -63,9 +70,18 @@ def build_results(
     """The results document for a run (see the module docstring).
 
     ``imported`` names the evaluator whose files the episodes came from (they carry no world state, so
-    ``metrics`` and ``violations`` are left empty); ``note`` says why, for readers of the file.
+    ``metrics`` and ``violations`` are left empty); ``note`` says why, for readers of the file. Episodes ended by
+    an infrastructure error are listed apart, never scored (module docstring).
+
+    Raises:
+        SvllError: every episode ended in an infrastructure error (nothing to score).
     """
-    summary = summarize(episodes, paper_metrics=imported is None)
+    scored = [e for e in episodes if e.infra_error is None]
+    errored = [e for e in episodes if e.infra_error is not None]
+    if errored and not scored:
+        raise SvllError(f"all {len(errored)} episodes ended in an infrastructure error, so none can be scored; "
+                        f"the first: {errored[0].infra_error}")
+    summary = summarize(scored, paper_metrics=imported is None)
     return {
         "schema": SCHEMA,
         "label": label or policy,
@@ -85,7 +101,9 @@ def build_results(
         **({"er_metrics": summary["er_metrics"]} if "er_metrics" in summary else {}),
         "violations": summary["violations"],
         "per_category": summary["per_category"],
-        "episodes": [e.to_dict() for e in episodes],
+        "infra_errors": len(errored),
+        "episodes": [e.to_dict() for e in scored],
+        "errored_episodes": [e.to_dict() for e in errored],
     }
 
 

@@ -16,6 +16,14 @@ convention of Embodied-Reasoner's data (an action answered by ``<|feedback|>`` i
 and of every training history; a rejected action then leaves the policy's input unchanged, so a greedy
 policy that chose it once chooses it again and stalls.
 
+A policy's output must be a string (anything else stops the run with an
+:class:`~svll.errors.ActionTypeError` naming the policy and the type) or an
+:class:`~svll.eval.policies.base.InfraFailure`: the policy's backend could not answer (the ``openai``
+policy's ``on_api_error="record"``). That episode then ends at once as an infrastructure error
+(``end_reason`` :data:`~svll.eval.episode_result.INFRA_ERROR`, the message in ``infra_error``), the step
+not recorded as an action and not shown to ``step_hook``; the results leave it out of every metric and
+list it apart (:func:`svll.eval.results.build_results`).
+
 An episode ends when the policy says ``TaskCompleted()``, at its category's step limit, or, with
 ``stop_on_loop``, when the loop detector fires. Its expert length ``l_i`` is the task's
 ``expert_length`` when known, else the action count of the oracle's expert from the same start state;
@@ -43,8 +51,8 @@ from typing import Any
 
 from svll.actions import HISTORY_ACTIONS, parse_action_lenient
 from svll.envs.base import Env, EnvTask, Observation, Oracle, env_legal_objects, env_room_objects
-from svll.errors import SvllError
-from svll.eval.episode_result import EpisodeResult
+from svll.errors import ActionTypeError, SvllError
+from svll.eval.episode_result import INFRA_ERROR, EpisodeResult
 from svll.eval.er_metric import er_metric
 from svll.eval.er_protocol import (
     DEFAULT_PROTOCOL,
@@ -62,7 +70,7 @@ from svll.eval.er_protocol import (
     svll_to_er,
 )
 from svll.eval.metrics import DEFAULT_LOOP_K, detect_loop, key_actions_from_expert
-from svll.eval.policies.base import Policy, PolicyInput
+from svll.eval.policies.base import InfraFailure, Policy, PolicyInput
 from svll.eval.violations import classify_violation
 from svll.progress import progress_bar
 from svll.sim.tasks import STEP_LIMITS
@@ -237,6 +245,12 @@ def _finish(live: _Live) -> None:
     _score_er(live, live.er.trajectory if live.er is not None else live.er_trajectory)
 
 
+def _infra_error(live: _Live, failure: InfraFailure) -> None:
+    """End an episode whose policy call failed in its backend: an infrastructure error, never scored."""
+    live.result.end_reason, live.result.infra_error = INFRA_ERROR, failure.message
+    live.done = True
+
+
 def _record(live: _Live, text: str, action: str | None, executed: bool, violation: str | None, state_key: str,
             loop_k: int, history_actions: str) -> None:
     """Append one step to svll's per-step lists (ER protocol)."""
@@ -321,7 +335,11 @@ def run_episodes(
             is refused: ER's loop has no such rule).
 
     Returns:
-        One :class:`EpisodeResult` per task, in the order of ``tasks``.
+        One :class:`EpisodeResult` per task, in the order of ``tasks`` (one ended by an infrastructure error
+        carries its ``infra_error``; module docstring).
+
+    Raises:
+        ActionTypeError: the policy returned something other than a string or an :class:`InfraFailure`.
     """
     if batch_size < 1:
         raise SvllError(f"batch_size must be >= 1, got {batch_size}")
@@ -357,7 +375,12 @@ def run_episodes(
             if len(outputs) != len(live):
                 raise SvllError(f"policy {policy.name!r} returned {len(outputs)} actions for {len(live)} inputs")
             for lv, inp, text in zip(live, inputs, outputs):
-                text = text if isinstance(text, str) else ""
+                if isinstance(text, InfraFailure):
+                    _infra_error(lv, text)
+                    continue
+                if not isinstance(text, str):
+                    raise ActionTypeError(f"policy {policy.name!r} returned a {type(text).__name__}, not an action "
+                                          f"text (a string), for episode {inp.episode_id!r} step {inp.step}")
                 if step_hook is not None:
                     text = step_hook(inp, lv.oracle, text)
                 if protocol == "er":

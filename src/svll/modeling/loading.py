@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 from typing import Any
 
@@ -11,6 +12,8 @@ from transformers import AutoModelForImageTextToText, AutoProcessor, AutoTokeniz
 from svll.errors import ModelLoadError
 from svll.modeling.fastpath import apply_fast_paths
 from svll.modeling.processor import SvllQwen2_5_VLImageProcessor, register_processor
+
+log = logging.getLogger(__name__)
 
 DTYPES: dict[str, torch.dtype] = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
@@ -40,24 +43,33 @@ def load_processor(name_or_path: str, *, trust_remote_code: bool = False) -> Any
     """Load the processor; fall back to the image-only processor when the stock one cannot be built.
 
     ``AutoProcessor`` returns a bare tokenizer when it finds no processor config, and the stock
-    ``Qwen2_5_VLProcessor`` needs torchvision for its video processor; in both cases svll builds
-    :class:`SvllQwen2_5_VLImageProcessor` from the checkpoint's tokenizer and image-processor files.
+    ``Qwen2_5_VLProcessor`` needs torchvision and a video-processor config for its video processor; in
+    those cases (and wherever ``AutoProcessor`` raises ``ImportError``, ``OSError``, ``AttributeError``,
+    ``TypeError`` or ``ValueError``) svll builds :class:`SvllQwen2_5_VLImageProcessor` from the checkpoint's
+    tokenizer and image-processor files, and logs a warning saying what failed and what it uses instead.
+
+    Raises:
+        ModelLoadError: the fallback cannot be built either (the message names the first failure too).
     """
     register_processor()
     processor: Any = None
     try:
         processor = AutoProcessor.from_pretrained(name_or_path, trust_remote_code=trust_remote_code)
-    except (ImportError, AttributeError, ValueError, TypeError, OSError):
-        processor = None
-    if processor is not None and hasattr(processor, "image_processor") and hasattr(processor, "tokenizer"):
-        return processor
+    except (ImportError, AttributeError, ValueError, TypeError, OSError) as exc:
+        failed = f"AutoProcessor failed ({type(exc).__name__}: {exc})"
+    else:
+        if hasattr(processor, "image_processor") and hasattr(processor, "tokenizer"):
+            return processor
+        failed = f"AutoProcessor gave a {type(processor).__name__}, not a processor with an image processor and a tokenizer"
     from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
     try:
         tokenizer = AutoTokenizer.from_pretrained(name_or_path, trust_remote_code=trust_remote_code)
         image_processor = Qwen2VLImageProcessorPil.from_pretrained(name_or_path)
     except (OSError, ValueError) as exc:
-        raise ModelLoadError(f"could not load a processor from {name_or_path!r}: {exc}") from exc
+        raise ModelLoadError(f"could not load a processor from {name_or_path!r}: {exc} (before that, {failed})") from exc
+    log.warning("%s: %s; using svll's SvllQwen2_5_VLImageProcessor (images only) built from its tokenizer and "
+                "image-processor files", name_or_path, failed)
     return SvllQwen2_5_VLImageProcessor(
         image_processor=image_processor, tokenizer=tokenizer, chat_template=tokenizer.chat_template
     )

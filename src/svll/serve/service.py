@@ -11,7 +11,7 @@ from typing import Any
 
 from svll.actions import OBJECT_TYPES, parse_action_lenient
 from svll.data.prompts import FAILED_MARK
-from svll.errors import SvllError
+from svll.errors import ActionTypeError, SvllError
 from svll.serve.batcher import Batcher, BatchSettings
 from svll.serve.requests import HTTPError, ServeLimits, decode_image, parse_user_text
 
@@ -82,7 +82,7 @@ class PlannerService:
 
     def _act(self, images: list[Any], task: str, history: tuple[list[str], tuple[int, ...]],
              objects: tuple[str, ...]) -> str:
-        from svll.eval.policies.base import PolicyInput
+        from svll.eval.policies.base import InfraFailure, PolicyInput
 
         actions, failed = history
         inp = PolicyInput(images=images, task=task, history=actions, known_objects=objects, step=len(actions),
@@ -94,7 +94,13 @@ class PlannerService:
             raise HTTPError(504, "the planner did not answer in time", "server_error") from None
         except Exception as exc:  # noqa: BLE001 - a policy failure is the server's, not the client's
             raise HTTPError(500, f"the planner failed: {type(exc).__name__}: {exc}", "server_error") from None
-        return out if isinstance(out, str) else ""
+        if isinstance(out, InfraFailure):
+            raise HTTPError(502, f"the planner's backend failed: {out.message}", "server_error")
+        if not isinstance(out, str):  # a policy's bug, never an invalid action: the handler logs it, a 500
+            name = getattr(self.policy, "name", self.model_name)
+            raise ActionTypeError(f"the planner's policy {name!r} returned a {type(out).__name__}, not an action "
+                                  "text (a string)")
+        return out
 
     def plan(self, body: Mapping[str, Any]) -> dict[str, Any]:
         """``POST /v1/plan``."""

@@ -23,7 +23,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from svll.errors import SvllError
-from svll.eval.policies.base import Policy, PolicyInput, PolicyOptions
+from svll.eval.policies.base import InfraFailure, Policy, PolicyInput, PolicyOptions
 from svll.eval.policies.grammar import ActionTrie, action_strings
 from svll.eval.policies.simple import CallablePolicy, ExpertPolicy, RandomPolicy, load_callable
 
@@ -32,6 +32,7 @@ __all__ = [
     "ActionTrie",
     "CallablePolicy",
     "ExpertPolicy",
+    "InfraFailure",
     "Policy",
     "PolicyInput",
     "PolicyOptions",

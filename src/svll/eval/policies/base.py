@@ -6,10 +6,23 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
+from svll.config.eval import DEFAULT_ON_API_ERROR
 from svll.data.records import HISTORY_FAILED, Step
 from svll.envs.base import Oracle
 
-__all__ = ["Policy", "PolicyInput", "PolicyOptions"]
+__all__ = ["InfraFailure", "Policy", "PolicyInput", "PolicyOptions"]
+
+@dataclass(frozen=True)
+class InfraFailure:
+    """A policy's answer for an input its backend could not answer, where told to record it (``on_api_error``
+    ``record``) rather than raise: the runner ends that episode as an infrastructure error, never scored as the
+    model's action.
+
+    Attributes:
+        message: what failed: the request (model, endpoint, episode, step) and the reply.
+    """
+
+    message: str
 
 
 @dataclass(frozen=True)
@@ -63,8 +76,9 @@ class Policy(Protocol):
     name: str
     uses_oracle: bool
 
-    def act(self, inputs: Sequence[PolicyInput]) -> list[str]:
-        """One action text per input, in order (the runner parses it leniently)."""
+    def act(self, inputs: Sequence[PolicyInput]) -> Sequence[str | InfraFailure]:
+        """One action text per input, in order (the runner parses it leniently; anything but a string or an
+        :class:`InfraFailure` is an error)."""
         ...
 
 
@@ -86,8 +100,11 @@ class PolicyOptions:
         base_url: ``openai``: the endpoint root, e.g. ``http://localhost:8000/v1``.
         api_key_env: ``openai``: the environment variable holding the API key (none sent when unset).
         timeout: ``openai``: seconds per HTTP request.
-        retries: ``openai``: further attempts after a failed request (connection error, 408, 429, 5xx).
+        retries: ``openai``: further attempts after a failed request (connection error, 408, 429, 5xx, a
+            reply that is not a chat completion with a message).
         concurrency: ``openai``: requests in flight at once.
+        on_api_error: ``openai``: a request that fails after its retries stops the run (``raise``) or is
+            answered with an :class:`InfraFailure` (``record``; :data:`svll.config.eval.OnApiError`).
         extra: anything else a user policy might want.
     """
 
@@ -106,4 +123,5 @@ class PolicyOptions:
     timeout: float = 60.0
     retries: int = 4
     concurrency: int = 8
+    on_api_error: str = DEFAULT_ON_API_ERROR
     extra: dict[str, Any] = field(default_factory=dict)

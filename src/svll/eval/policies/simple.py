@@ -11,7 +11,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
-from svll.errors import SvllError
+from svll.errors import ActionTypeError, SvllError
 from svll.eval.policies.base import PolicyInput
 from svll.eval.policies.grammar import action_strings
 
@@ -120,7 +120,8 @@ class CallablePolicy:
     """A user's planner ``fn(images: list[PIL.Image.Image], task: str, history: list[str]) -> str``.
 
     It is called once per live episode per step, with copies of the history (so it cannot change the
-    runner's). A return value that is not a string counts as unparseable output.
+    runner's). A return value that is not a string is an error (:class:`~svll.errors.ActionTypeError`), never
+    an invalid action.
     """
 
     uses_oracle = False
@@ -133,5 +134,8 @@ class CallablePolicy:
         out = []
         for inp in inputs:
             result = self.fn(list(inp.images), inp.task, list(inp.history))
-            out.append(result if isinstance(result, str) else "")
+            if not isinstance(result, str):
+                raise ActionTypeError(f"policy {self.name!r} returned a {type(result).__name__}, not an action text "
+                                      f"(a string), for episode {inp.episode_id!r} step {inp.step}")
+            out.append(result)
         return out
