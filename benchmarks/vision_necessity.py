@@ -107,7 +107,9 @@ def main() -> None:
 
     root = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="svll_vision_"))
     root.mkdir(parents=True, exist_ok=True)
-    cfg = load_pipeline_config(args.config, [*BENCHMARK_DEFAULTS, *args.overrides, f"output_dir={root / 'pipeline'}"])
+    # The direct recipe trains stage2.overrides.train.max_steps, the benchmark's own knob (not Stage 1's too).
+    cfg = load_pipeline_config(args.config, ["direct_stage2.equal_compute=false", *BENCHMARK_DEFAULTS, *args.overrides,
+                                             f"output_dir={root / 'pipeline'}"])
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     stages = resolve_stage_configs(cfg, source=args.config)

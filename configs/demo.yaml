@@ -1,18 +1,18 @@
 # svll pipeline --config configs/demo.yaml   (what `bash scripts/demo.sh` runs)
 # The CPU demo: an xs tiny Qwen2.5-VL trained from scratch on simulator expert episodes,
-# Stage 1 -> Stage 2 -> Direct Stage 2 (ablation) -> Stage-2 rollout preferences -> Stage 3, then every row
-# evaluated closed-loop on the same held-out test-split tasks. Aimed at under 20 minutes on 2 CPU cores.
-# Tuned on val-split tasks, never on the test split: batch 8 learnt more per second than 4 or 16, the
-# xs model more per step than wider or deeper ones, a short system text halves the prompt, and a
-# from-scratch vision encoder trains (freeze.vision_encoder: false). Steps are what the model needs most:
-# the Direct Stage 2 recipe at 16,000 steps solved 35.3%, 39.3% and 45.7% of 300 held-out tasks in three runs
-# on 2026-12-21 (49.3% and 49.0% on 2026-12-14, before the simulator's changes of 2026-12-16), where its
-# 10,000-step demo rows gave 27.0% and 34.5%; single runs differ by 6-10 points (docs/results.md, 2026-12-21).
-# So Stage 2 gets most of the 20 minutes: Stage 1 1,500 steps, Stage 2 and Direct Stage 2 16,000 each, side by
-# side on the two cores (until 2026-12-16: 3,500 each, one after the other; until 2026-12-18: 7,000; until
-# 2026-12-21: 10,000). The pipeline took 13 minutes at 25.4 steps/s each; at the slowest speed measured
-# (19.6 steps/s, the morning of 2026-12-21) it would take about 16.
-# 1,000 episodes: 600, 2,000 or 3,000 gave no more (docs/results.md, 2026-12-21).
+# Stage 1 -> Stage 2 -> Direct Stage 2 (ablation) -> Stage-2 rollout preferences -> Stage 3 (Bias-DPO, and plain DPO
+# beside it), then every row evaluated closed-loop on the same held-out test-split tasks. Aimed at under 20
+# minutes on 2 CPU cores.
+# Tuned on val-split tasks: batch 8 learnt more per second than 4 or 16, the xs model more per step than wider
+# or deeper ones, a short system text halves the prompt, a from-scratch vision encoder trains
+# (freeze.vision_encoder: false), and 1,000 episodes did as well as 600, 2,000 or 3,000 (docs/results.md,
+# 2026-12-18 and 2026-12-21). Not so the step count: 16,000 Stage-2 steps (from 10,000) were chosen on
+# 2026-12-21 from test-split runs on seeds 2,000,000..2,000,299 (the val evidence that day was mixed), so that
+# block is spent: the rows are scored on a fresh block (eval.seed below) that no decision has looked at.
+# Direct Stage 2 trains as many steps as Stage 1 and Stage 2 together (direct_stage2.equal_compute: 17,500),
+# so the ablation differs in its curriculum, not its compute. Stage 2 and Direct Stage 2 train side by side on
+# the two cores. One run is one draw (single runs spread ~10 points): claims about the recipe are judged over
+# seeds with `svll study --config configs/demo.yaml --seeds 0 1 2` (docs/results.md).
 # Measured: README "Headline results" and docs/results.md.
 # Stages 1-2 encode their training steps once before the first step (train.pre_encode, auto: ~0.3 GB here),
 # so a step only gathers tensors and no data-loader worker is needed (benchmarks/train_throughput.py).
@@ -64,10 +64,10 @@ stage3:
     # 3e-4 kept SR (14% vs Stage 2's 13%) and cut CVR with intervals apart
     train: {max_steps: 100, batch_size: 8, learning_rate: 3.0e-4, logging_steps: 5, save_steps: 50, save_total_limit: 1}
 eval:
-  episodes: 200            # test-split seeds 2,000,000..2,000,199, never trained on; 200 tasks give SR
-                           # intervals of at most about +-7 points (80: +-11), and rows are compared on the same
-                           # tasks (McNemar's test, a paired bootstrap): the report's paired comparisons
-  seed: 0
+  episodes: 200            # 200 tasks give SR intervals of at most about +-7 points (80: +-11), and rows are
+                           # compared on the same tasks (McNemar's test, paired bootstraps): the paired comparisons
+  seed: 500000             # test-split seeds 2,500,000..2,500,199: a block chosen once (2026-12-22), for reporting
+                           # only; offsets 0..299, scored while choosing the steps, are spent
   batch_size: 16
   temperature: 0.0
-  rows: [base, direct_stage2, stage1, stage2, stage3, expert, expert_history, random, stage2_blank]
+  rows: [base, direct_stage2, stage1, stage2, stage3, stage3_dpo, expert, expert_history, random, stage2_blank]

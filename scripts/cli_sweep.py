@@ -67,6 +67,7 @@ KINDS: dict[str | tuple[str, str], str] = {
     ("import-er", "out"): "out_file",
     ("prefs build", "out"): "out_dir",
     ("pipeline", "from_step"): "step",
+    ("study", "out"): "out_dir",
     "config": "yaml_file",
     "overrides": "overrides",
     "image_root": "in_dir",
@@ -316,6 +317,8 @@ def baseline(command: str, f: Files) -> list[str]:
         "prefs build": ["--policy", "random", "--episodes", "1", "--out", str(t / "prefs"), "--no-progress"],
         "pipeline": ["--config", tiny_config("pipeline"), f"output_dir={t / 'pipe'}", "--no-progress",
                      *(f"{stage}.config={tiny_config(stage)}" for stage in ("stage1", "stage2", "stage3"))],
+        "study": ["--config", tiny_config("pipeline"), "--seeds", "0", "--out", str(t / "study"), "--no-progress",
+                  *(f"{stage}.config={tiny_config(stage)}" for stage in ("stage1", "stage2", "stage3"))],
         "serve": ["--policy", "random", "--port", "0"],
     }
     return list(table[command])
@@ -449,7 +452,7 @@ def override_cases(command: str, base: list[str], f: Files) -> Iterator[Case]:
     from svll.config import STAGE_CONFIGS
     from svll.config.pipeline import PipelineConfig
 
-    schema = PipelineConfig if command == "pipeline" else STAGE_CONFIGS[command.split()[-1]]
+    schema = PipelineConfig if command in ("pipeline", "study") else STAGE_CONFIGS[command.split()[-1]]
     yield Case(command, "overrides", "unknown key", [*base, "no_such.key=1"], ["no_such"])
     yield Case(command, "overrides", "no key", [*base, "=1"], ["'=1'"])
     for key, annotation in _leaf_fields(schema):

@@ -31,9 +31,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mistake-rate", type=float, default=0.0,
                    help="recovery demonstrations in the training episodes (data.mistake_rate; 0: none)")
     p.add_argument("--val-episodes", type=int, default=200, help="val-split tasks to evaluate on (seeds 0..)")
+    p.add_argument("--split", default="val", help="the split scored on: val (a tuning tool refuses test)")
     p.add_argument("--out", required=True, type=Path, help="work directory (data, base, model, val results)")
     p.add_argument("overrides", nargs="*", help="stage overrides, e.g. train.learning_rate=3e-3")
     a = p.parse_args(argv)
+    from svll.errors import SvllError
+    from svll.sim.splits import tuning_split
+
+    try:
+        tuning_split(a.split, "stage2_val.py")
+    except SvllError as e:
+        p.error(str(e))
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
     import torch
@@ -49,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     a.out.mkdir(parents=True, exist_ok=True)
     data = generate_dataset(a.out / "data", episodes=a.episodes, seed=0, split="train", image_size=112,
                             perturb_rate=0.1, mistake_rate=a.mistake_rate, progress=False)
-    val = generate_dataset(a.out / "val", episodes=a.val_episodes, seed=0, split="val", image_size=112,
+    val = generate_dataset(a.out / a.split, episodes=a.val_episodes, seed=0, split=a.split, image_size=112,
                            perturb_rate=0.1, progress=False)
     base = Path(save_tiny_model(a.out / "base", size="xs", seed=0))
     run = argparse.Namespace(steps=a.steps, logging_steps=500, overrides=["data.eval_fraction=0.05", *a.overrides])
@@ -59,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     seconds = time.perf_counter() - start
     results = a.out / "val_results.json"
     subprocess.run([sys.executable, "-m", "svll.cli", "eval", "--policy", f"hf:{a.out / 'model'}", "--env", "sim",
-                    "--tasks", str(a.out / "val" / "tasks.jsonl"), "--episodes", str(a.val_episodes),
+                    "--tasks", str(a.out / a.split / "tasks.jsonl"), "--episodes", str(a.val_episodes),
                     "--batch-size", "16", "--out", str(results), "--no-progress"], check=True)
     metrics = json.loads(results.read_text(encoding="utf-8"))["metrics"]
     print(json.dumps({"episodes": a.episodes, "mistake_rate": a.mistake_rate, "train_steps": data.n_steps, "val_tasks": val.n_episodes,

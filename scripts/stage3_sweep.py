@@ -82,7 +82,7 @@ class Sweep:
 
         d = self.cfg.data
         if not (out / ("tasks.jsonl" if tasks_only else "train.json")).is_file():
-            generate_dataset(out, episodes=episodes, seed=seed, split="val", image_size=d.image_size, labels=d.labels,
+            generate_dataset(out, episodes=episodes, seed=seed, split=self.args.split, image_size=d.image_size, labels=d.labels,
                              categories=d.categories, perturb_rate=d.perturb_rate, tasks_only=tasks_only,
                              progress=False)
 
@@ -247,6 +247,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=80, help="val-split closed-loop tasks")
     p.add_argument("--seed", type=int, default=0, help="first val-split task seed")
     p.add_argument("--ll-episodes", type=int, default=40, help="val-split expert episodes for the log-likelihood")
+    p.add_argument("--split", default="val", help="the split scored on: val (a tuning tool refuses test)")
     p.add_argument("--variants", nargs="*", default=[], help=f"built-in variants: {', '.join(BUILTIN)}")
     p.add_argument("--variant", action="append", default=[], help="NAME=SETTING,SETTING,... (repeatable)")
     p.add_argument("--threads", type=int, default=1)
@@ -254,6 +255,13 @@ def main(argv: list[str] | None = None) -> int:
                    help="print the table of every variant in OUT/results.jsonl evaluated on --episodes/--seed (the latest "
                         "row of each) and exit")
     args = p.parse_args(argv)
+    from svll.errors import SvllError
+    from svll.sim.splits import tuning_split
+
+    try:
+        tuning_split(args.split, "stage3_sweep.py")
+    except SvllError as e:
+        p.error(str(e))
     if args.table:
         out = Path(args.out)
         latest: dict[str, dict[str, Any]] = {}

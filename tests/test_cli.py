@@ -46,7 +46,7 @@ def test_data_convert_writes_steps(tmp_path):
 
 def test_bad_record_is_named_and_skip_counts_it(tmp_path):
     records = json.loads(ER_SAMPLE.read_text())[:3]
-    records[1]["messages"][2]["content"] = "<DecisionMaking>fly to Moon</DecisionMaking>"
+    records[1]["images"] = records[1]["images"][:-1]  # one <image> without its file
     bad = ER_SAMPLE.parent / "_bad_tmp.json"
     try:
         bad.write_text(json.dumps(records))

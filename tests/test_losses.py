@@ -16,15 +16,13 @@ from svll.losses import (
     DEFAULT_LABEL_SMOOTHING,
     DEFAULT_SFT_WEIGHT,
     DEFAULT_UL_THRESHOLD,
+    STANDARD_DPO,
     BiasDPOLoss,
     BiasDPOOutput,
     bias_dpo_loss,
 )
 
 # Hyperparameters with w=1, a=1, b=0, tau=+inf, eps=0: Bias-DPO reduces to standard DPO.
-STANDARD_DPO = dict(
-    chosen_weight=1.0, dpo_weight=1.0, sft_weight=0.0, ul_threshold=math.inf, label_smoothing=0.0
-)
 
 
 def _sigmoid(x: float) -> float:
@@ -123,11 +121,42 @@ def _textbook_dpo(pc: float, pr: float, rc: float, rr: float, beta: float) -> fl
 
 
 def _trl_sigmoid_loss(pc, pr, rc, rr, beta: float) -> torch.Tensor:
-    # trl DPOTrainer, loss_type="sigmoid", f_divergence_type="reverse_kl".
-    chosen_logratios = pc - rc
-    rejected_logratios = pr - rr
-    delta_score = chosen_logratios - rejected_logratios
-    return -torch.nn.functional.logsigmoid(beta * delta_score)
+    """trl's own DPOTrainer._compute_loss (loss_type="sigmoid", f_divergence_type="reverse_kl"), called on a model
+    whose per-token log-probs sum to the given sequence log-probs and with precomputed reference log-probs: one
+    example a call, so the batch mean trl returns is that example's loss. Not a copy of trl's formula: if trl's
+    loss changes, this changes with it."""
+    from collections import defaultdict
+    from types import SimpleNamespace
+
+    from trl import DPOTrainer
+
+    class _Model(torch.nn.Module):
+        def __init__(self, logps: torch.Tensor) -> None:
+            super().__init__()
+            self.logps = logps
+
+        def forward(self, **_: object) -> SimpleNamespace:
+            n = self.logps.shape[0]
+            log_probs = torch.zeros(n, 3, dtype=self.logps.dtype)
+            log_probs[:, 1] = self.logps  # one completion token carries the whole sequence log-prob
+            return SimpleNamespace(log_probs=log_probs, entropy=torch.zeros(n, 3), mean_logits=torch.zeros(n, 3),
+                                   is_top1=torch.zeros(n, 3, dtype=torch.bool))
+
+    identity = SimpleNamespace(device=torch.device("cpu"), gather_for_metrics=lambda t: t, gather=lambda t: t)
+    out = []
+    for i in range(pc.shape[0]):
+        model = _Model(torch.stack([pc[i], pr[i]]))
+        stub = SimpleNamespace(
+            model=model, accelerator=identity, aux_loss_enabled=False, ld_alpha=None, precompute_ref_logps=True,
+            f_divergence_type="reverse_kl", loss_types=["sigmoid"], loss_weights=[1.0], beta=beta,
+            label_smoothing=0.0, use_weighting=False, _metrics=defaultdict(lambda: defaultdict(list)),
+            _total_train_tokens=0, _tp_size=1,
+        )
+        inputs = {"input_ids": torch.zeros(2, 4, dtype=torch.long), "attention_mask": torch.ones(2, 4, dtype=torch.long),
+                  "completion_mask": torch.tensor([[0, 0, 1, 0]] * 2), "ref_chosen_logps": rc[i:i + 1],
+                  "ref_rejected_logps": rr[i:i + 1]}
+        out.append(DPOTrainer._compute_loss(stub, model, inputs, False))
+    return torch.stack(out)
 
 
 def test_standard_dpo_special_case_matches_textbook_and_trl() -> None:

@@ -12,6 +12,7 @@ import pytest
 
 from svll.config import load_saved_config
 from svll.errors import ConfigError, SvllError
+from svll.losses import STANDARD_DPO
 from svll.pipeline import (
     ROWS,
     STEPS,
@@ -28,7 +29,7 @@ PIPELINE_YAMLS = [REPO / "configs" / "demo.yaml", TINY]
 
 # configs/tiny/pipeline.yaml made smaller still: a few episodes, two or three optimizer steps a stage.
 MINI = [
-    "data.train_episodes=8", "eval.episodes=4", "eval.batch_size=4", "prefs.episodes=2", "prefs.target_pairs=8",
+    "data.train_episodes=8", "eval.episodes=4", "eval.batch_size=4", "eval.likelihood_episodes=2", "prefs.episodes=2", "prefs.target_pairs=8",
     "prefs.batch_size=2", "stage1.overrides.train.max_steps=2", "stage1.overrides.train.logging_steps=1",
     "stage2.overrides.train.max_steps=3", "stage2.overrides.train.logging_steps=1",
     # a checkpoint every step, so a killed Stage 2 can resume from it (test_resume_from_checkpoint)
@@ -68,7 +69,7 @@ def test_shipped_pipeline_configs_validate(path: Path) -> None:
     assert path.read_text().splitlines()[0].startswith("# svll pipeline --config")
     cfg = load_pipeline_config(path)
     stages = resolve_stage_configs(cfg)
-    assert set(stages) == {"stage1", "stage2", "direct_stage2", "stage3"}
+    assert set(stages) == {"stage1", "stage2", "direct_stage2", "stage3", "stage3_dpo"}
     run = Path(cfg.output_dir)
     assert stages["stage1"].model.name_or_path == str(run / "base")
     assert stages["stage2"].model.name_or_path == stages["stage1"].output_dir
@@ -76,11 +77,19 @@ def test_shipped_pipeline_configs_validate(path: Path) -> None:
     assert stages["stage3"].model.name_or_path == stages["stage2"].output_dir
     assert stages["stage3"].data.train_file == str(run / "prefs" / "pairs.jsonl")
     assert (stages["stage1"].prompt.history, stages["stage2"].prompt.history) == ("blocked", "full")
-    # The ablation differs from Stage 2 only in where it starts (and where it writes).
+    # The ablation differs from Stage 2 only in where it starts (and where it writes), and trains as many steps as
+    # Stage 1 and Stage 2 together (equal compute; same batch and schedule).
     s2, d2 = (stages[k].model_dump() for k in ("stage2", "direct_stage2"))
+    assert d2["train"]["max_steps"] == stages["stage1"].train.max_steps + stages["stage2"].train.max_steps
     for d in (s2, d2):
-        d.pop("output_dir"), d["model"].pop("name_or_path")
+        d.pop("output_dir"), d["model"].pop("name_or_path"), d["train"].pop("max_steps")
     assert s2 == d2
+    # Plain DPO differs from Stage 3 only in the loss (standard DPO) and where it writes.
+    s3, dpo = (stages[k].model_dump() for k in ("stage3", "stage3_dpo"))
+    assert dpo["bdpo"] | STANDARD_DPO == dpo["bdpo"]
+    for d in (s3, dpo):
+        d.pop("output_dir"), d.pop("bdpo")
+    assert s3 == dpo
     assert cfg.eval.rows == list(ROWS) and cfg.prefs.counterfactual
 
 
@@ -116,7 +125,10 @@ def test_overrides_merge_dotted_and_nested_keys(tmp_path: Path) -> None:
     p = tmp_path / "p.yaml"
     p.write_text("output_dir: r\nstage2:\n  config: configs/tiny/stage2.yaml\n"
                  "  overrides: {train.max_steps: 7, train: {batch_size: 3}, prompt.max_history: 2}\n")
-    s2 = resolve_stage_configs(load_pipeline_config(p, ["stage2.overrides.train.learning_rate=5e-4"]))["stage2"]
+    with pytest.raises(ConfigError, match="direct_stage2.equal_compute': needs train.max_steps"):
+        load_pipeline_config(p)  # Stage 1 counts epochs: equal steps cannot be known before the data
+    s2 = resolve_stage_configs(load_pipeline_config(p, ["stage2.overrides.train.learning_rate=5e-4",
+                                                        "direct_stage2.equal_compute=false"]))["stage2"]
     assert (s2.train.max_steps, s2.train.batch_size, s2.prompt.max_history) == (7, 3, 2)
     assert s2.train.learning_rate == pytest.approx(5e-4)
     assert s2.train.epochs == 6  # the rest comes from configs/tiny/stage2.yaml
@@ -160,9 +172,19 @@ def test_miniature_pipeline_report_has_every_row_and_column(mini_run) -> None:
         assert section in report, section
     comparisons = json.loads((out / "comparisons.json").read_text())
     assert [(c["a"], c["b"]) for c in comparisons["comparisons"]] == [
-        ("stage2", "direct_stage2"), ("stage3", "stage2"), ("stage2", "stage1"), ("stage2", "stage2_blank"),
-        ("stage2", "base")]
+        ("stage2", "direct_stage2"), ("stage3", "stage2"), ("stage3", "stage3_dpo"), ("stage3_dpo", "stage2"),
+        ("stage2", "stage1"), ("stage2", "stage2_blank"), ("stage2", "base")]
     assert all(c["n"] == 4 and 0 <= c["SR"]["p"] <= 1 for c in comparisons["comparisons"])
+    assert all(c["CVR"]["test"] == "paired-cluster-bootstrap" for c in comparisons["comparisons"])
+    # The expert's log-likelihood before and after each Stage 3, on held-out val expert steps.
+    likelihood = json.loads((out / "likelihood.json").read_text())
+    assert set(likelihood["models"]) == {"stage2", "stage3", "stage3_dpo"} and likelihood["steps"] > 0
+    assert likelihood["models"]["stage2"]["delta"] == 0 and "## Expert likelihood (displacement)" in report
+    assert all(s >= 1_000_000 for s in likelihood["seeds"])  # val split
+    dpo = json.loads((out / "stage3_dpo" / "train_report.json").read_text())
+    assert all(e["loss/ul"] == 0 for e in dpo["losses"] if "loss/ul" in e)
+    saved = load_saved_config(out / "stage3_dpo")
+    assert (saved["bdpo"]["chosen_weight"], saved["bdpo"]["sft_weight"], saved["bdpo"]["ul_threshold"]) == (1.0, 0.0, float("inf"))
     assert "Stage 3 (LoRA + Bias-DPO)" in report  # the Stage 3 vs Stage 2 verdict, whichever way it goes
     history_expert = json.loads((out / "eval" / "expert_history.json").read_text())
     assert history_expert["policy"] == "expert:history"
@@ -397,7 +419,8 @@ def test_preference_rounds_roll_out_stage3_and_train_its_adapter_further(mini_ru
     cfg = _mini(out, "prefs.rounds=1", "prefs.premature_termination=true")
     pipeline = Pipeline(cfg)
     names = [s.name for s in pipeline.steps]
-    assert names[names.index("stage3") + 1 : names.index("stage3") + 3] == ["prefs_round2", "stage3_round2"]
+    at = names.index("prefs_round2")
+    assert names[at + 1] == "stage3_round2" and at > names.index("stage3")
     assert pipeline.rows[pipeline.rows.index("stage3") + 1] == "stage3_round2"
     status = _status(_run(cfg))
     # The extension changes the pairs of round 1 too (prefs.premature_termination), so prefs reruns...
@@ -441,3 +464,15 @@ def test_rounds_and_the_extension_keys_leave_earlier_fingerprints_as_before(tmp_
     assert rounds["stage3_round3"].deps == ("stage2", "prefs_round3", "stage3_round2")
     assert fingerprint("prefs", steps("prefs.premature_termination=true")["prefs"].config, {}) != \
         fingerprint("prefs", plain["prefs"].config, {})
+
+
+def test_likelihood_summary_is_the_change_from_stage2() -> None:
+    from svll.pipeline.recipe import likelihood_summary
+
+    doc = likelihood_summary({"stage2": [-1.0, -2.0], "stage3": [-0.5, -3.0], "stage3_dpo": [-2.0, -2.5]},
+                             episodes=1, seeds=[1_100_000, 1_100_000])
+    assert doc["steps"] == 2 and doc["models"]["stage2"]["delta"] == 0
+    assert doc["models"]["stage3"]["delta"] == pytest.approx(-0.25)  # (+0.5 - 1.0) / 2
+    assert doc["models"]["stage3"]["lower_share"] == 0.5 and doc["models"]["stage3_dpo"]["lower_share"] == 1.0
+    with pytest.raises(ValueError, match="expected 2"):
+        likelihood_summary({"stage2": [-1.0, -2.0], "stage3": [-1.0]}, episodes=1, seeds=[0, 0])

@@ -44,7 +44,7 @@ def test_key_comparisons_are_judged_on_the_pairs(runs):
     assert c["SR"]["diff"] == pytest.approx(8 / N) and c["label_b"] == "Direct Stage 2"
     assert c["SPL"]["diff"] == pytest.approx(0.5 * 8 / N)  # every success scores l/p = 2/4
     text = "\n".join(findings(runs))
-    assert "Stage 2 after Stage 1 beats Direct Stage 2 (no Stage 1): SR 50.0% vs 30.0% on the same 40 tasks " \
+    assert "Stage 2 after Stage 1 beats Direct Stage 2 (no Stage 1, equal steps): SR 50.0% vs 30.0% on the same 40 tasks " \
            "(10 won, 2 lost; McNemar p = 0.039)" in text
     # one task each way: no verdict, whatever the intervals would say
     assert "Stage 3 (LoRA + Bias-DPO) does not clearly beat Stage 2 in this setting" in text
@@ -73,3 +73,14 @@ def test_rows_on_other_tasks_fall_back_to_the_intervals():
         e["task_id"] = "other-" + e["task_id"]
     assert paired_comparisons(runs) == [] and stage_ordering(runs)["above"] == []
     assert any("Stage 2 beats Stage 1 alone: SR 50.0% [" in line for line in findings(runs))
+
+
+def test_bias_dpo_is_judged_against_plain_dpo_on_the_pairs(runs):
+    runs = {**runs, "stage3_dpo": _row(set(range(5)), "SVLL-Stage 3, plain DPO")}
+    comps = {(c["a"], c["b"]): c for c in paired_comparisons(runs)}
+    assert ("stage3", "stage3_dpo") in comps and ("stage3_dpo", "stage2") in comps
+    c = comps[("stage3", "stage3_dpo")]
+    assert (c["SR"]["wins"], c["SR"]["losses"]) == (15, 0)  # stage3 solves 0..18 and 30, plain DPO 0..4
+    assert c["CVR"]["diff"] == 0 and c["CVR"]["test"] == "paired-cluster-bootstrap"
+    text = "\n".join(findings(runs))
+    assert "Stage 3 with Bias-DPO beats Stage 3 with plain DPO: SR 50.0% vs 12.5% on the same 40 tasks" in text

@@ -39,4 +39,4 @@ eval:
   seed: 0
   batch_size: 8
   stop_on_loop: true  # untrained models loop: end those episodes early
-  rows: [base, direct_stage2, stage1, stage2, stage3, expert, expert_history, random, stage2_blank]
+  rows: [base, direct_stage2, stage1, stage2, stage3, stage3_dpo, expert, expert_history, random, stage2_blank]

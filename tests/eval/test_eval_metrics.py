@@ -282,3 +282,40 @@ def test_the_report_counts_endings_from_the_episodes_of_a_file_that_predates_the
     doc = build_results(eps, policy="old", env="sim", seed=0)
     del doc["endings"]
     assert "| old | 1 | 0 | 1 |" in render_markdown([doc])  # success 0, after a rejected action 1
+
+
+# --- per-action rates clustered by episode -------------------------------------------------------
+
+
+def test_var_and_cvr_intervals_resample_episodes_not_actions() -> None:
+    from svll.eval.metrics import ratio_bootstrap_interval, valid_action_rate, violation_rate
+
+    # one episode of 10 violating actions among 9 clean ones: an action-level interval would be narrow
+    eps = [EpisodeResult(task_id=f"t{i}", task="t", category="search", actions=["Observe()"] * 10,
+                         executable=[i != 0] * 10, violations=[("invalid_navigation" if i == 0 else None)] * 10)
+           for i in range(10)]
+    cvr = violation_rate(eps)
+    assert (cvr.value, cvr.n, cvr.unit, cvr.interval) == (0.1, 100, "actions", "cluster-bootstrap")
+    low, high = wilson_interval(10, 100)
+    assert cvr.high - cvr.low > high - low  # correlated actions: wider than the independent-actions interval
+    assert (cvr.low, cvr.high) == ratio_bootstrap_interval([10] + [0] * 9, [10] * 10)
+    assert valid_action_rate(eps).value == pytest.approx(0.9)
+    # every episode at the same rate: no spread; no actions: (0, 1)
+    assert ratio_bootstrap_interval([1, 2], [10, 20]) == pytest.approx((0.1, 0.1))
+    assert ratio_bootstrap_interval([], []) == (0.0, 1.0)
+
+
+def test_paired_ratio_bootstrap_keeps_pairs_and_strata() -> None:
+    from svll.eval.metrics import paired_ratio_bootstrap
+
+    a = [(1, 10), (0, 10), (3, 10), (2, 10)]
+    b = [(0, 10), (0, 10), (1, 10), (2, 10)]
+    diff, low, high, p = paired_ratio_bootstrap(a, b)
+    assert diff == pytest.approx(6 / 40 - 3 / 40) and low <= diff <= high and 0 < p <= 1
+    assert paired_ratio_bootstrap(a, a)[0] == 0 and paired_ratio_bootstrap(a, a)[3] == 1.0
+    # within strata the resampled units keep each stratum's size; the difference itself is the same
+    assert paired_ratio_bootstrap(a, b, strata=[0, 0, 1, 1])[0] == pytest.approx(diff)
+    with pytest.raises(ValueError, match="one stratum per unit"):
+        paired_ratio_bootstrap(a, b, strata=[0])
+    with pytest.raises(ValueError, match="same length"):
+        paired_ratio_bootstrap(a, b[:2])

@@ -1,5 +1,5 @@
 """The ``svll`` command, every parser of it: ``model``, ``data``, ``sim``, ``train``, ``export``, ``eval``,
-``report``, ``import-er``, ``prefs``, ``pipeline``, ``serve``.
+``report``, ``import-er``, ``prefs``, ``pipeline``, ``study``, ``serve``.
 
 - :mod:`svll.cli.common`: ``--debug`` (once, a parent of every leaf command), overrides, schema-backed flags.
 - :mod:`svll.cli.tools`: ``model tiny``, ``data convert|validate``, ``sim generate|show``, ``export``.
@@ -15,7 +15,7 @@ import sys
 
 from svll.cli.common import Parser, guarded, parse_args_with_overrides
 from svll.cli.eval import add_eval_parsers
-from svll.cli.pipeline import add_pipeline_parser
+from svll.cli.pipeline import add_pipeline_parser, add_study_parser
 from svll.cli.prefs import add_prefs_parser
 from svll.cli.serve import add_serve_parser
 from svll.cli.tools import add_tool_parsers
@@ -33,6 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_eval_parsers(sub)
     add_prefs_parser(sub)
     add_pipeline_parser(sub)
+    add_study_parser(sub)
     add_serve_parser(sub)
     return parser
 

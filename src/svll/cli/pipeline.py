@@ -1,14 +1,15 @@
-"""``svll pipeline --config FILE [--from STEP] [key=value ...] [--no-progress]``: the recipe end to end."""
+"""``svll pipeline --config FILE [--from STEP] [key=value ...] [--no-progress]``: the recipe end to end;
+``svll study --config FILE --seeds 0 1 2 [--out DIR] [key=value ...]``: the recipe over model seeds."""
 
 from __future__ import annotations
 
 import argparse
 import shlex
 
-from svll.cli.common import leaf
+from svll.cli.common import integer, leaf
 from svll.config.pipeline import STEPS
 
-__all__ = ["add_pipeline_parser", "run_pipeline_command"]
+__all__ = ["add_pipeline_parser", "add_study_parser", "run_pipeline_command", "run_study_command"]
 
 
 def add_pipeline_parser(sub: argparse._SubParsersAction) -> None:
@@ -41,4 +42,38 @@ def run_pipeline_command(args: argparse.Namespace) -> int:
         cfg = load_pipeline_config(args.config, args.overrides)
         run_pipeline(cfg, from_step=args.from_step, progress=not args.no_progress,
                      echo=lambda line: print(line, flush=True), command=command)
+    return 0
+
+
+def add_study_parser(sub: argparse._SubParsersAction) -> None:
+    """``svll study --config FILE --seeds 0 1 2 [--out DIR] [--seeds-at-once N] [key=value ...]``."""
+    p = leaf(sub, "study", help="the pipeline once per model seed, then a study report: means over seeds with their "
+                                "spread, the paper's claims as paired tests pooled over (seed, task) pairs")
+    p.add_argument("--config", required=True, help="pipeline YAML, e.g. configs/demo.yaml")
+    p.add_argument("--seeds", required=True, nargs="+", type=integer(0), metavar="K",
+                   help="model seeds (model.seed), e.g. 0 1 2")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="study directory; seed K runs in DIR/seed<K> (default: the config's output_dir + '_study')")
+    p.add_argument("--seeds-at-once", type=integer(1), default=1, metavar="N",
+                   help="seed pipelines side by side, the config's jobs shared out among them (default 1: one seed "
+                        "after the other, each running its steps side by side)")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="dotted overrides for every seed's pipeline")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars inside the steps")
+    p.set_defaults(fn=run_study_command)
+
+
+def run_study_command(args: argparse.Namespace) -> int:
+    """The ``svll study`` command."""
+    from svll.config.pipeline import read_pipeline_config
+    from svll.locks import lock_directory
+
+    out = args.out or read_pipeline_config(args.config, args.overrides).output_dir.rstrip("/") + "_study"
+    words = ["svll", "study", "--config", args.config, "--seeds", *map(str, args.seeds), "--out", out,
+             *(["--seeds-at-once", str(args.seeds_at_once)] if args.seeds_at_once != 1 else []), *args.overrides]
+    command = " ".join(shlex.quote(w) for w in words)
+    with lock_directory(out, what="study directory", command=command):
+        from svll.pipeline.study import run_study
+
+        run_study(args.config, args.seeds, out, overrides=args.overrides, seeds_at_once=args.seeds_at_once,
+                  progress=not args.no_progress, echo=lambda line: print(line, flush=True), command=command)
     return 0

@@ -59,6 +59,7 @@ ROWS: dict[str, Row] = {
     "stage1": Row("SVLL-Stage 1", model="stage1"),
     "stage2": Row("SVLL-Stage 2", model="stage2"),
     "stage3": Row("SVLL-Stage 3", model="stage3"),
+    "stage3_dpo": Row("SVLL-Stage 3, plain DPO", model="stage3_dpo"),
     "expert": Row("Expert", spec="expert"),
     "expert_history": Row("Expert, frame + history only", spec="expert:history"),
     "random": Row("Random", spec="random"),
@@ -67,13 +68,14 @@ ROWS: dict[str, Row] = {
 """Evaluation rows by key, in report order; results go to ``eval/<key>.json``."""
 
 RowKey = Literal[
-    "base", "direct_stage2", "stage1", "stage2", "stage3", "expert", "expert_history", "random", "stage2_blank"
+    "base", "direct_stage2", "stage1", "stage2", "stage3", "stage3_dpo", "expert", "expert_history", "random",
+    "stage2_blank",
 ]
 
 
 STEPS: tuple[str, ...] = (
-    "data", "eval_tasks", "base", "stage1", "stage2", "direct_stage2", "prefs", "stage3",
-    *(f"eval_{k}" for k in ROWS), "report",
+    "data", "eval_tasks", "base", "stage1", "stage2", "direct_stage2", "prefs", "stage3", "stage3_dpo",
+    "likelihood", *(f"eval_{k}" for k in ROWS), "report",
 )
 """Every step, in the order they run (``--from`` takes one of these, or ``eval`` for the first eval row)."""
 class PipelineModel(Section):
@@ -121,6 +123,12 @@ class StageSpec(Section):
 
 
 class DirectStage2Spec(Section):
+    equal_compute: bool = Field(
+        True,
+        description="Train as many optimizer steps as Stage 1 and Stage 2 together (train.max_steps = stage1's + "
+        "stage2's; same batch and schedule), so that the ablation differs from the recipe in its curriculum, not in "
+        "its compute; false: stage2's max_steps. A train.max_steps in overrides wins.",
+    )
     overrides: dict[str, Any] = Field(
         default_factory=dict,
         description="Merged over stage2's config and overrides for the Direct Stage 2 run (default: none, "
@@ -134,6 +142,12 @@ class PipelineEval(EvalLoopConfig):
     episodes: int = Field(100, ge=1, description="Held-out tasks (test split), the same for every row.")
     rows: list[RowKey] = Field(
         default_factory=lambda: list(ROWS), description=f"Rows to evaluate, any of {', '.join(ROWS)} (report order is fixed)."
+    )
+    likelihood_episodes: int = Field(
+        40, ge=0,
+        description="Val-split expert episodes (seeds 100,000..) on which the expert's log-likelihood is scored "
+        "before and after each Stage 3 (stage2 against stage3 and stage3_dpo: the likelihood displacement the "
+        "paper names); 0: not measured.",
     )
 
     @field_validator("rows")

@@ -13,23 +13,28 @@ SR        share of episodes whose final state satisfies the goal and    episodes
 SPL       ``mean_i S_i * l_i / max(p_i, l_i)``                          episodes    percentile bootstrap
                                                                                     (2000 resamples of
                                                                                     episodes, seed 0)
-VAR       executable actions / all actions (unparseable = not           actions     Wilson score
-          executable), over all steps of all episodes
+VAR       executable actions / all actions (unparseable = not           actions     episode-level
+          executable), over all steps of all episodes                              (cluster) bootstrap
 LR        share of episodes with a loop: some window of ``K+1``         episodes    Wilson score
           consecutive world states holds at most two distinct states
-CVR       actions committing one of the four violations / all actions   actions     Wilson score
+CVR       actions committing one of the four violations / all actions   actions     episode-level
+                                                                                    (cluster) bootstrap
 ========  ===========================================================  ==========  ==================
 
-VAR's and CVR's Wilson intervals treat actions as independent draws; actions of one episode are
-correlated, so those intervals are narrower than an episode-level (cluster) interval would be. SPL is
-a mean of values in ``[0, 1]`` with a spike at 0, so a t interval would be poor; the bootstrap is
-seeded, so the same episodes always give the same interval.
+VAR and CVR are rates over actions, but the actions of one episode are not independent draws (a policy
+that loops repeats its mistake): their intervals resample whole episodes (:func:`ratio_bootstrap_interval`,
+the ratio of the resampled sums), never single actions. SPL is a mean of values in ``[0, 1]`` with a
+spike at 0, so a t interval would be poor. Every bootstrap is seeded, so the same episodes always give
+the same interval.
 
 **Paired comparisons** (:func:`paired_comparison`): two rows that played the same tasks (matched by
 task id and seed) are compared on the pairs, not by overlapping intervals. SR: McNemar's exact test
 (:func:`mcnemar_exact`), a two-sided binomial test on the discordant pairs (tasks one row solved and the
 other did not). SPL: a seeded paired bootstrap of the mean per-task difference (:func:`paired_bootstrap`),
-with its 95% percentile interval and a two-sided p-value.
+with its 95% percentile interval and a two-sided p-value. VAR and CVR: the same over tasks, of the
+difference of the two rows' rates (:func:`paired_ratio_bootstrap`: a task's episodes stay together, so
+an episode's actions are one cluster). Pairs may carry strata (the model seeds of a study): resampling
+then keeps each stratum's size.
 
 **Premature termination** (``premature_termination``, svll's, not the paper's): the share of episodes whose
 last action is ``TaskCompleted()`` while the goal does not hold (Wilson interval).
@@ -69,9 +74,12 @@ __all__ = [
     "ENDINGS",
     "METRICS",
     "Estimate",
+    "action_counts",
     "bootstrap_mean_interval",
     "mcnemar_exact",
     "paired_bootstrap",
+    "paired_ratio_bootstrap",
+    "ratio_bootstrap_interval",
     "detect_loop",
     "er_metrics_summary",
     "er_success_rate",
@@ -79,7 +87,9 @@ __all__ = [
     "key_actions_from_expert",
     "loop_rate",
     "ordered_categories",
+    "pair_episodes",
     "paired_comparison",
+    "paired_rates",
     "premature_termination_rate",
     "spl",
     "spl_value",
@@ -110,7 +120,7 @@ class Estimate:
         high: upper end of the 95% interval.
         n: how many units the estimate is over (``unit``).
         unit: ``"episodes"`` or ``"actions"``.
-        interval: how the interval was computed: ``"wilson"`` or ``"bootstrap"``.
+        interval: how the interval was computed: ``"wilson"``, ``"bootstrap"`` or ``"cluster-bootstrap"`` (episodes resampled).
     """
 
     value: float
@@ -180,14 +190,16 @@ def mcnemar_exact(wins: int, losses: int) -> float:
 
 
 def paired_bootstrap(
-    a: Sequence[float], b: Sequence[float], *, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0
+    a: Sequence[float], b: Sequence[float], *, strata: Sequence[object] | None = None,
+    resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0,
 ) -> tuple[float, float, float, float]:
     """Paired bootstrap of the mean difference ``mean(a_i - b_i)`` (the same units, e.g. tasks, in both).
 
     Pairs are resampled together (seeded: the same values give the same result). The interval is the
     95% percentile interval of the resampled mean differences ``d*``; the two-sided p-value is that of
     the shifted (null) bootstrap distribution, ``(1 + #{|d* - d| >= |d|}) / (1 + resamples)``, so it is
-    never 0 and is 1 when ``d = 0``.
+    never 0 and is 1 when ``d = 0``. With ``strata`` (one label per pair: a study's model seeds) pairs are
+    resampled within each stratum.
 
     Returns:
         ``(difference, low, high, p)``.
@@ -200,12 +212,93 @@ def paired_bootstrap(
         return 0.0, 0.0, 0.0, 1.0
     d = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
     mean = float(d.mean())
-    rng = np.random.default_rng(seed)
-    means = d[rng.integers(0, len(d), size=(resamples, len(d)))].mean(axis=1)
+    means = d[_resample_indices(len(d), strata, resamples, seed)].mean(axis=1)
     low, high = np.quantile(means, [0.025, 0.975])
     # a tolerance, so that resamples equal to the mean up to rounding count as "as extreme" when d is 0
     extreme = int(np.sum(np.abs(means - mean) >= abs(mean) - 1e-12))
     return mean, float(low), float(high), (1 + extreme) / (1 + resamples)
+
+
+def _resample_indices(n: int, strata: Sequence[object] | None, resamples: int, seed: int) -> Any:
+    """``(resamples, n)`` indices drawn with replacement, within each stratum when ``strata`` are given."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    if strata is None:
+        return rng.integers(0, n, size=(resamples, n))
+    if len(strata) != n:
+        raise ValueError(f"expected one stratum per unit, got {len(strata)} for {n}")
+    groups: dict[object, list[int]] = {}
+    for i, g in enumerate(strata):
+        groups.setdefault(g, []).append(i)
+    parts = [np.asarray(ix)[rng.integers(0, len(ix), size=(resamples, len(ix)))] for ix in groups.values()]
+    return np.concatenate(parts, axis=1)
+
+
+def ratio_bootstrap_interval(
+    numerators: Sequence[float], denominators: Sequence[float], *, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0
+) -> tuple[float, float]:
+    """95% episode-level (cluster) bootstrap interval of the rate ``sum(numerators) / sum(denominators)``.
+
+    Each unit (an episode) contributes its count of events (``numerators[i]``, e.g. violations) and of
+    actions (``denominators[i]``); whole units are resampled, so correlated actions inside an episode are
+    never treated as independent draws. Seeded: the same units give the same interval.
+
+    Returns:
+        ``(low, high)``; ``(0, 1)`` without actions; the rate twice when every unit has the same rate.
+    """
+    import numpy as np
+
+    num, den = np.asarray(numerators, dtype=np.float64), np.asarray(denominators, dtype=np.float64)
+    if len(num) != len(den):
+        raise ValueError(f"expected as many numerators as denominators, got {len(num)} and {len(den)}")
+    if len(num) == 0 or den.sum() <= 0:
+        return 0.0, 1.0
+    rate = float(num.sum() / den.sum())
+    if len(num) == 1 or np.allclose(num, rate * den):
+        return rate, rate
+    idx = _resample_indices(len(num), None, resamples, seed)
+    sums = den[idx].sum(axis=1)
+    rates = np.divide(num[idx].sum(axis=1), sums, out=np.full(resamples, rate), where=sums > 0)
+    low, high = np.quantile(rates, [0.025, 0.975])
+    return float(low), float(high)
+
+
+def paired_ratio_bootstrap(
+    a: Sequence[tuple[float, float]], b: Sequence[tuple[float, float]], *, strata: Sequence[object] | None = None,
+    resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0,
+) -> tuple[float, float, float, float]:
+    """Paired cluster bootstrap of the difference of two per-action rates, ``rate(A) - rate(B)``.
+
+    ``a[i]`` and ``b[i]`` are ``(events, actions)`` of the same task (unit ``i``) under rows A and B; the
+    rate of a row is ``sum(events) / sum(actions)`` over the units. Units are resampled together (within
+    each stratum when ``strata`` are given: the seed of a study), so an episode's actions stay one cluster
+    and the comparison stays paired. The interval is the 95% percentile interval of the resampled
+    differences; the two-sided p-value is that of the shifted (null) distribution, as in
+    :func:`paired_bootstrap`.
+
+    Returns:
+        ``(difference, low, high, p)``.
+    """
+    import numpy as np
+
+    if len(a) != len(b):
+        raise ValueError(f"paired units must have the same length, got {len(a)} and {len(b)}")
+    if len(a) == 0:
+        return 0.0, 0.0, 0.0, 1.0
+    xa, xb = np.asarray(a, dtype=np.float64).reshape(-1, 2), np.asarray(b, dtype=np.float64).reshape(-1, 2)
+
+    def rate(x: Any, idx: Any) -> Any:
+        den = x[idx, 1].sum(axis=-1)
+        return np.divide(x[idx, 0].sum(axis=-1), den, out=np.zeros_like(den, dtype=np.float64), where=den > 0)
+
+    every = np.arange(len(xa))
+    diff = float(rate(xa, every) - rate(xb, every))
+    idx = _resample_indices(len(xa), strata, resamples, seed)
+    diffs = rate(xa, idx) - rate(xb, idx)
+    low, high = np.quantile(diffs, [0.025, 0.975])
+    extreme = int(np.sum(np.abs(diffs - diff) >= abs(diff) - 1e-12))
+    return diff, float(low), float(high), (1 + extreme) / (1 + resamples)
 
 
 def _proportion(k: int, n: int, unit: str) -> Estimate:
@@ -287,9 +380,17 @@ def spl(episodes: Sequence[EpisodeResult]) -> Estimate:
     return Estimate(sum(values) / len(values) if values else 0.0, low, high, len(values), "episodes", "bootstrap")
 
 
+def _action_rate(events: Sequence[int], episodes: Sequence[EpisodeResult]) -> Estimate:
+    """A per-action rate with its episode-level bootstrap interval (:func:`ratio_bootstrap_interval`)."""
+    actions = [e.steps for e in episodes]
+    n = sum(actions)
+    low, high = ratio_bootstrap_interval(events, actions)
+    return Estimate(sum(events) / n if n else 0.0, low, high, n, "actions", "cluster-bootstrap")
+
+
 def valid_action_rate(episodes: Sequence[EpisodeResult]) -> Estimate:
-    """VAR: executable actions / all actions, over every step of every episode."""
-    return _proportion(sum(sum(e.executable) for e in episodes), sum(e.steps for e in episodes), "actions")
+    """VAR: executable actions / all actions, over every step of every episode (episode-clustered interval)."""
+    return _action_rate([sum(e.executable) for e in episodes], episodes)
 
 
 def loop_rate(episodes: Sequence[EpisodeResult]) -> Estimate:
@@ -298,9 +399,14 @@ def loop_rate(episodes: Sequence[EpisodeResult]) -> Estimate:
 
 
 def violation_rate(episodes: Sequence[EpisodeResult]) -> Estimate:
-    """CVR: actions committing one of the four violations / all actions."""
-    k = sum(v is not None for e in episodes for v in e.violations)
-    return _proportion(k, sum(e.steps for e in episodes), "actions")
+    """CVR: actions committing one of the four violations / all actions (episode-clustered interval)."""
+    return _action_rate([sum(v is not None for v in e.violations) for e in episodes], episodes)
+
+
+def action_counts(episode: EpisodeResult) -> dict[str, tuple[int, int]]:
+    """``(events, actions)`` of one episode for each per-action rate: ``VAR`` (executable) and ``CVR`` (violating)."""
+    return {"VAR": (sum(episode.executable), episode.steps),
+            "CVR": (sum(v is not None for v in episode.violations), episode.steps)}
 
 
 def premature_termination_rate(episodes: Sequence[EpisodeResult]) -> Estimate:
@@ -356,6 +462,13 @@ def _pair_keys(episodes: Sequence[EpisodeResult]) -> list[tuple[str, int | None,
     return keys
 
 
+def pair_episodes(a: Sequence[EpisodeResult], b: Sequence[EpisodeResult]) -> list[tuple[EpisodeResult, EpisodeResult]]:
+    """The episodes of runs A and B that played the same task (task id and seed; a task played twice pairs in
+    order), as ``(a, b)`` in A's order."""
+    by_key = dict(zip(_pair_keys(b), b))
+    return [(ea, by_key[k]) for k, ea in zip(_pair_keys(a), a) if k in by_key]
+
+
 def paired_comparison(
     a: Sequence[EpisodeResult], b: Sequence[EpisodeResult], *, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0
 ) -> dict[str, Any] | None:
@@ -367,8 +480,7 @@ def paired_comparison(
         "ties", "p", "test"}, "SPL": {"a", "b", "diff", "ci95", "p", "test", "resamples", "seed"}}``: values
         are fractions, ``diff`` is A - B, ``wins`` the tasks A solved and B did not, ``losses`` the reverse.
     """
-    by_key = dict(zip(_pair_keys(b), b))
-    pairs = [(ea, by_key[k]) for k, ea in zip(_pair_keys(a), a) if k in by_key]
+    pairs = pair_episodes(a, b)
     if not pairs:
         return None
     n = len(pairs)
@@ -383,7 +495,28 @@ def paired_comparison(
                "p": mcnemar_exact(wins, losses), "test": "mcnemar-exact"},
         "SPL": {"a": sum(spl_a) / n, "b": sum(spl_b) / n, "diff": diff, "ci95": [low, high], "p": p,
                 "test": "paired-bootstrap", "resamples": resamples, "seed": seed},
+        **paired_rates(pairs, resamples=resamples, seed=seed),
     }
+
+
+def paired_rates(
+    pairs: Sequence[tuple[EpisodeResult, EpisodeResult]], *, strata: Sequence[object] | None = None,
+    resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0,
+) -> dict[str, dict[str, Any]]:
+    """VAR and CVR of rows A and B on paired episodes, their difference by :func:`paired_ratio_bootstrap`.
+
+    Returns:
+        ``{"VAR": {...}, "CVR": {...}}``, each ``{"a", "b", "diff", "ci95", "p", "test", "resamples", "seed"}``.
+    """
+    out = {}
+    for name in ("VAR", "CVR"):
+        ca = [action_counts(ea)[name] for ea, _ in pairs]
+        cb = [action_counts(eb)[name] for _, eb in pairs]
+        diff, low, high, p = paired_ratio_bootstrap(ca, cb, strata=strata, resamples=resamples, seed=seed)
+        rate = [sum(c[0] for c in x) / max(1, sum(c[1] for c in x)) for x in (ca, cb)]
+        out[name] = {"a": rate[0], "b": rate[1], "diff": diff, "ci95": [low, high], "p": p,
+                     "test": "paired-cluster-bootstrap", "resamples": resamples, "seed": seed}
+    return out
 
 
 ENDINGS: tuple[str, ...] = (

@@ -195,16 +195,25 @@ def format_p(p: float) -> str:
 def paired_table(comparisons: Sequence[dict[str, Any]]) -> list[str]:
     """Markdown rows of paired comparisons (:func:`svll.eval.metrics.paired_comparison`, each with ``label_a`` and
     ``label_b``): tasks both played, tasks won and lost by A, ΔSR with McNemar's exact p, ΔSPL with its paired
-    bootstrap 95% interval and p. Differences are A - B in percentage points."""
-    out = ["| A vs B | tasks | A won / lost | SR A vs B (%) | ΔSR (points) | McNemar p | ΔSPL (points) [95%] | bootstrap p |",
-           "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    bootstrap 95% interval and p, ΔCVR with its paired episode-level bootstrap interval and p (where the
+    comparison has it). Differences are A - B in percentage points."""
+    out = ["| A vs B | tasks | A won / lost | SR A vs B (%) | ΔSR (points) | McNemar p | ΔSPL (points) [95%] | bootstrap p "
+           "| ΔCVR (points) [95%] | bootstrap p |",
+           "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for c in comparisons:
-        sr, spl = c["SR"], c["SPL"]
-        low, high = spl["ci95"]
+        sr = c["SR"]
         out.append(f"| {c['label_a']} vs {c['label_b']} | {c['n']} | {sr['wins']} / {sr['losses']} | "
                    f"{100 * sr['a']:.1f} vs {100 * sr['b']:.1f} | {100 * sr['diff']:+.1f} | {format_p(sr['p'])} | "
-                   f"{100 * spl['diff']:+.1f} [{100 * low:+.1f}, {100 * high:+.1f}] | {format_p(spl['p'])} |")
+                   f"{_diff_cells(c['SPL'])} | {_diff_cells(c.get('CVR'))} |")
     return out
+
+
+def _diff_cells(d: dict[str, Any] | None) -> str:
+    """``+1.2 [-0.3, +2.8] | 0.11``: a bootstrap difference in points and its p (``– | –`` when absent)."""
+    if d is None:
+        return "– | –"
+    low, high = d["ci95"]
+    return f"{100 * d['diff']:+.1f} [{100 * low:+.1f}, {100 * high:+.1f}] | {format_p(d['p'])}"
 
 
 def _violation_table(rows: Sequence[tuple[str, dict[str, Any]]]) -> list[str]:

@@ -51,7 +51,7 @@ from typing import Any
 
 import yaml
 
-from svll.atomic import atomic_write_text
+from svll.atomic import atomic_write_json, atomic_write_text
 from svll.config.eval import EvalConfig, EvalLoopConfig
 from svll.config.overrides import expand_dotted, has_dotted, merge, read_yaml, set_dotted, validate
 from svll.config.pipeline import (
@@ -67,6 +67,7 @@ from svll.config.prefs import PrefsConfig
 from svll.config.stages import STAGE_CONFIGS, StageConfig
 from svll.errors import ConfigError, SvllError
 from svll.locks import lock_directory
+from svll.losses import STANDARD_DPO
 from svll.pipeline.jobs import ParallelStepRunner
 from svll.pipeline.report import COMPARISONS_FILENAME
 from svll.pipeline.steps import PipelineResult, PipelineStep, RunLayout, WorkerSpec
@@ -87,6 +88,9 @@ __all__ = [
 CONFIG_FILENAME = "pipeline_config.yaml"
 _STEP_LABELS = {"stage2": "Stage-2", "stage3": "Stage-3"}
 
+
+PLAIN_DPO: dict[str, float] = {f"bdpo.{k}": v for k, v in STANDARD_DPO.items()}
+"""The plain-DPO Stage 3 (``stage3_dpo``): Stage 3's config with the loss at standard DPO."""
 
 # Keys of a stage config the pipeline sets itself: overriding them would break the chain.
 _PIPELINE_KEYS = ("stage", "output_dir", "model.name_or_path", "data.train_file", "train.resume")
@@ -137,22 +141,34 @@ def resolve_stage_configs(cfg: PipelineConfig, *, source: str = "pipeline") -> d
     train_file = str(layout.train_data / "train.json")
     base = _base_path(cfg, layout)
     s2_layers = [("stage2.overrides", cfg.stage2.overrides)]
+    stage1 = _stage_config("stage1", cfg.stage1.config, [("stage1.overrides", cfg.stage1.overrides)], {
+        "output_dir": str(layout.stage("stage1")), "model.name_or_path": base, "data.train_file": train_file,
+    }, source)
+    direct_layers = []
+    if cfg.direct_stage2.equal_compute:
+        stage2 = _stage_config("stage2", cfg.stage2.config, s2_layers, {"output_dir": str(layout.stage("stage2")),
+                               "model.name_or_path": base, "data.train_file": train_file}, source)
+        if stage1.train.max_steps <= 0 or stage2.train.max_steps <= 0:
+            raise ConfigError(f"{source}: key 'direct_stage2.equal_compute': needs train.max_steps set (> 0) in stage1 "
+                              f"and stage2, got {stage1.train.max_steps} and {stage2.train.max_steps} (epochs give "
+                              "different step counts on the spatial subset and the temporal set); set both, or "
+                              "direct_stage2.equal_compute: false")
+        steps = stage1.train.max_steps + stage2.train.max_steps
+        direct_layers = [("direct_stage2.equal_compute", {"train": {"max_steps": steps}})]
     return {
-        "stage1": _stage_config("stage1", cfg.stage1.config, [("stage1.overrides", cfg.stage1.overrides)], {
-            "output_dir": str(layout.stage("stage1")), "model.name_or_path": base, "data.train_file": train_file,
-        }, source),
+        "stage1": stage1,
         "stage2": _stage_config("stage2", cfg.stage2.config, s2_layers, {
             "output_dir": str(layout.stage("stage2")), "model.name_or_path": str(layout.stage("stage1")),
             "data.train_file": train_file,
         }, source),
         "direct_stage2": _stage_config(
-            "stage2", cfg.stage2.config, [*s2_layers, ("direct_stage2.overrides", cfg.direct_stage2.overrides)], {
+            "stage2", cfg.stage2.config, [*s2_layers, *direct_layers, ("direct_stage2.overrides", cfg.direct_stage2.overrides)], {
                 "output_dir": str(layout.stage("direct_stage2")), "model.name_or_path": base, "data.train_file": train_file,
             }, source),
-        "stage3": _stage_config("stage3", cfg.stage3.config, [("stage3.overrides", cfg.stage3.overrides)], {
-            "output_dir": str(layout.stage("stage3")), "model.name_or_path": str(layout.stage("stage2")),
-            "data.train_file": str(layout.prefs / "pairs.jsonl"),
-        }, source),
+        **{name: _stage_config("stage3", cfg.stage3.config, [("stage3.overrides", cfg.stage3.overrides)], {
+            "output_dir": str(layout.stage(name)), "model.name_or_path": str(layout.stage("stage2")),
+            "data.train_file": str(layout.prefs / "pairs.jsonl"), **loss,
+        }, source) for name, loss in (("stage3", {}), ("stage3_dpo", PLAIN_DPO))},
         **{f"stage3_round{k}": _stage_config("stage3", cfg.stage3.config, [("stage3.overrides", cfg.stage3.overrides)], {
             "output_dir": str(layout.stage(f"stage3_round{k}")), "model.name_or_path": str(layout.stage("stage2")),
             "data.train_file": str(round_prefs_dir(layout, k) / "pairs.jsonl"),
@@ -207,7 +223,17 @@ class Pipeline(ParallelStepRunner):
         if "stage3" in rows:
             need |= {"prefs", "stage3"}
             need |= {f"{step}_round{k}" for k in self.rounds for step in ("prefs", "stage3")}
+        if "stage3_dpo" in rows:
+            need |= {"prefs", "stage3_dpo"}
+        if self.likelihood_models():
+            need.add("likelihood")
         return need
+
+    def likelihood_models(self) -> list[str]:
+        """The steps whose expert log-likelihood the ``likelihood`` step scores: Stage 2 and each Stage 3 row
+        (none when ``eval.likelihood_episodes`` is 0 or no Stage 3 row is chosen)."""
+        stage3 = [k for k in ("stage3", "stage3_dpo") if k in self.rows]
+        return ["stage2", *stage3] if stage3 and self.cfg.eval.likelihood_episodes else []
 
     def _build_steps(self) -> list[PipelineStep]:
         cfg, lay = self.cfg, self.layout
@@ -239,8 +265,12 @@ class Pipeline(ParallelStepRunner):
             PipelineStep("prefs", ("stage2",), {**prefs_cfg, "seed": prefs_seed, **gen,
                                         "device": cfg.eval.device, "history_actions": prefs_history(cfg)},
                  lambda resume: self._run_prefs(prefs_seed), (lay.prefs,), (lay.prefs / "pairs.jsonl",)),
-            PipelineStep("stage3", ("stage2", "prefs"), stage_cfg["stage3"], self._stage_runner("stage3"), (lay.stage("stage3"),),
-                 (lay.stage("stage3") / "train_report.json",), resumable=True),
+            *(PipelineStep(name, ("stage2", "prefs"), stage_cfg[name], self._stage_runner(name), (lay.stage(name),),
+                           (lay.stage(name) / "train_report.json",), resumable=True) for name in ("stage3", "stage3_dpo")),
+            PipelineStep("likelihood", tuple(self.likelihood_models()),
+                         {"episodes": cfg.eval.likelihood_episodes, "seed": LIKELIHOOD_SEED,
+                          "split": "val", **gen, "device": cfg.eval.device},
+                         self._run_likelihood, (lay.likelihood_data, lay.likelihood), (lay.likelihood,)),
         ]
         for k in round_numbers(cfg.prefs.rounds):
             # Round k: the previous adapter's rollouts on the next `episodes` fresh seeds, then that adapter trained on.
@@ -380,6 +410,28 @@ class Pipeline(ParallelStepRunner):
                         f"counterfactual); {who} violation rate {100 * s['policy_violation_rate']:.1f}% "
                         f"of {s['policy_actions']} sampled actions"}
 
+    def _run_likelihood(self, resume: bool) -> dict[str, Any]:
+        from svll.data.sources import load_steps
+        from svll.eval.offline import action_logps
+        from svll.eval.policies import PolicyOptions, build_policy
+        from svll.sim.generate import generate_dataset
+
+        d, lay = self.cfg.data, self.layout
+        r = generate_dataset(lay.likelihood_data, episodes=self.cfg.eval.likelihood_episodes, seed=LIKELIHOOD_SEED,
+                             split="val", image_size=d.image_size, labels=d.labels, categories=d.categories,
+                             perturb_rate=d.perturb_rate, progress=self.progress)
+        steps = load_steps(lay.likelihood_data / "train.json").steps
+        logps = {}
+        for name in self.likelihood_models():
+            policy = build_policy(f"hf:{lay.stage(name)}", PolicyOptions(device=self.cfg.eval.device))
+            logps[name] = action_logps(policy.model, policy.encoder, steps)
+        doc = likelihood_summary(logps, episodes=r.n_episodes, seeds=list(r.seeds))
+        atomic_write_json(lay.likelihood, doc)
+        parts = [f"{name} {doc['models'][name]['delta']:+.3f} nats/step" for name in logps if name != "stage2"]
+        return {"steps": len(steps), **{f"delta_{k}": v["delta"] for k, v in doc["models"].items() if k != "stage2"},
+                "line": f"expert log-likelihood on {len(steps)} val expert steps, Stage 2 "
+                        f"{doc['models']['stage2']['mean']:.3f}; change: {', '.join(parts)}"}
+
     def _eval_runner(self, key: str) -> Callable[[bool], dict[str, Any]]:
         def run(resume: bool) -> dict[str, Any]:
             return self._run_eval(key)
@@ -408,6 +460,35 @@ class Pipeline(ParallelStepRunner):
 
         path = write_pipeline_report(self)
         return {"report": str(path), "line": str(path)}
+
+
+LIKELIHOOD_SEED = 100_000
+"""First val-split seed of the ``likelihood`` step's expert episodes (apart from the val tasks tuning scores on)."""
+
+
+def likelihood_summary(logps: dict[str, list[float]], *, episodes: int, seeds: list[int]) -> dict[str, Any]:
+    """The expert's log-likelihood per model and its change from Stage 2 (the likelihood displacement).
+
+    Args:
+        logps: model step -> ``log pi(a_t | x_t)`` of each held-out expert step (the same steps for every model);
+            ``stage2`` is the reference.
+        episodes: expert episodes the steps come from.
+        seeds: their first and last task seed.
+
+    Returns:
+        ``{"steps", "episodes", "seeds", "models": {name: {"mean", "delta", "lower_share", "logps"}}}``: ``mean`` in
+        nats per step, ``delta`` the mean change from Stage 2, ``lower_share`` the share of steps where the model
+        gives the expert's action less probability than Stage 2 does.
+    """
+    ref = logps["stage2"]
+    n = len(ref)
+    models = {}
+    for name, values in logps.items():
+        if len(values) != n:
+            raise ValueError(f"{name}: {len(values)} log-probs, expected {n} (stage2's)")
+        models[name] = {"mean": sum(values) / max(1, n), "delta": sum(v - r for v, r in zip(values, ref)) / max(1, n),
+                        "lower_share": sum(v < r for v, r in zip(values, ref)) / max(1, n), "logps": values}
+    return {"steps": n, "episodes": episodes, "seeds": seeds, "models": models}
 
 
 def pipeline_jobs(cfg: PipelineConfig) -> int:

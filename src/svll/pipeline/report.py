@@ -33,26 +33,26 @@ class PipelineView(Protocol):
     steps: Sequence[PipelineStep]
     rounds: Sequence[int]
 
-__all__ = ["ALPHA", "COMPARISONS", "COMPARISONS_FILENAME", "findings", "paired_comparisons", "round_table",
+__all__ = ["ALPHA", "COMPARISONS", "COMPARISONS_FILENAME", "findings", "likelihood_table", "paired_comparisons", "round_table",
            "stage_ordering", "write_pipeline_report"]
 
 ALPHA = 0.05
 """Significance level of the paired tests (each test on its own; no correction for several comparisons)."""
 
 COMPARISONS: tuple[tuple[str, str], ...] = (
-    ("stage2", "direct_stage2"), ("stage3", "stage2"), ("stage2", "stage1"), ("stage2", "stage2_blank"),
-    ("stage2", "base"),
+    ("stage2", "direct_stage2"), ("stage3", "stage2"), ("stage3", "stage3_dpo"), ("stage3_dpo", "stage2"),
+    ("stage2", "stage1"), ("stage2", "stage2_blank"), ("stage2", "base"),
 )
 """The key comparisons (row A, row B) of the report's paired table, where both rows ran."""
 
-ORDERED_ROWS: tuple[str, ...] = ("base", "stage1", "stage2", "direct_stage2", "stage3")
+ORDERED_ROWS: tuple[str, ...] = ("base", "stage1", "stage2", "direct_stage2", "stage3", "stage3_dpo")
 """The rows whose ordering the report states (the stages and the base they start from)."""
 
 COMPARISONS_FILENAME = "comparisons.json"
 
 
 _STAGE_LABELS = {"stage1": "SVLL-Stage 1", "stage2": "SVLL-Stage 2", "direct_stage2": "Direct Stage 2",
-                 "stage3": "SVLL-Stage 3"}
+                 "stage3": "SVLL-Stage 3", "stage3_dpo": "SVLL-Stage 3, plain DPO"}
 
 
 def _episodes(runs: dict[str, dict[str, Any]]) -> dict[str, list[EpisodeResult]]:
@@ -197,7 +197,8 @@ def _evidence(c: dict[str, Any]) -> str:
 
 
 _NAMES = {("stage3", "stage2"): ("Stage 3 (LoRA + Bias-DPO)", "Stage 2"),
-          ("stage2", "direct_stage2"): ("Stage 2 after Stage 1", "Direct Stage 2 (no Stage 1)"),
+          ("stage3", "stage3_dpo"): ("Stage 3 with Bias-DPO", "Stage 3 with plain DPO"),
+          ("stage2", "direct_stage2"): ("Stage 2 after Stage 1", "Direct Stage 2 (no Stage 1, equal steps)"),
           ("stage2", "stage1"): ("Stage 2", "Stage 1 alone"),
           ("stage2", "base"): ("Stage 2", "the zero-shot base")}
 
@@ -247,8 +248,11 @@ def findings(runs: dict[str, dict[str, Any]]) -> list[str]:
         else:
             text = unclear
         if a == "stage3":
-            cvr = runs["stage3"]["metrics"]["CVR"], runs["stage2"]["metrics"]["CVR"]
-            text += f" CVR {_pct(cvr[0])} vs {_pct(cvr[1])}."
+            cvr = runs[a]["metrics"]["CVR"], runs[b]["metrics"]["CVR"]
+            text += f" CVR {_pct(cvr[0])} vs {_pct(cvr[1])}"
+            d = c.get("CVR") if c is not None else None
+            text += (f" (difference {100 * d['diff']:+.1f} points [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}], "
+                     f"episode-level paired bootstrap {_p(d['p'])})." if d else ".")
         out.append(text)
     round_keys = sorted((k for k in sr if k.startswith("stage3_round")), key=lambda k: int(k[len("stage3_round"):]))
     for key in round_keys:
@@ -276,6 +280,22 @@ def findings(runs: dict[str, dict[str, Any]]) -> list[str]:
     ordering = stage_ordering(runs, eps)
     if ordering is not None:
         out.append(_ordering_sentence(ordering))
+    return out
+
+
+def likelihood_table(doc: dict[str, Any]) -> list[str]:
+    """The expert's log-likelihood on held-out val expert steps per model, and its change from Stage 2 (the
+    likelihood displacement the paper says standard DPO causes and Bias-DPO prevents)."""
+    lo, hi = doc["seeds"][0], doc["seeds"][-1]
+    out = ["## Expert likelihood (displacement)", "",
+           f"log π(expert action | prompt), summed over the action's tokens, on {doc['steps']} expert steps of "
+           f"{doc['episodes']} val-split episodes (seeds {lo}..{hi}), teacher-forced. Δ: the mean change from "
+           "SVLL-Stage 2 in nats per step; lower: the share of steps whose expert action lost probability.", "",
+           "| model | mean log-lik. | Δ vs Stage 2 | lower |", "|---|---:|---:|---:|"]
+    for name, m in doc["models"].items():
+        delta = "–" if name == "stage2" else f"{m['delta']:+.3f}"
+        lower = "–" if name == "stage2" else f"{100 * m['lower_share']:.0f}%"
+        out.append(f"| {_stage_label(name)} | {m['mean']:.3f} | {delta} | {lower} |")
     return out
 
 
@@ -325,7 +345,8 @@ def write_pipeline_report(pipeline: PipelineView) -> Path:
     markers = {s.name: read_json(lay.marker(s.name)) or {} for s in pipeline.steps if s.name != "report"}
     rounds = list(pipeline.rounds)
     stage_reports = {n: read_json(lay.stage(n) / "train_report.json") or {}
-                     for n in ("stage1", "stage2", "direct_stage2", "stage3", *(f"stage3_round{k}" for k in rounds))
+                     for n in ("stage1", "stage2", "direct_stage2", "stage3", "stage3_dpo",
+                               *(f"stage3_round{k}" for k in rounds))
                      if n in markers}
 
     out = [f"# svll pipeline report: {root}", ""]
@@ -390,6 +411,9 @@ def write_pipeline_report(pipeline: PipelineView) -> Path:
                    if cfg.prefs.premature_termination else " Pair types: the paper's four."),
                 "", "```", format_summary(summary), "```"]
 
+    likelihood = read_json(lay.likelihood) if "likelihood" in markers else None
+    if likelihood:
+        out += ["", *likelihood_table(likelihood)]
     if rounds:
         out += ["", *round_table(runs, markers, rounds)]
 

@@ -70,6 +70,14 @@ class RunLayout:
     def prefs(self) -> Path:
         return self.root / "prefs"
 
+    @property
+    def likelihood_data(self) -> Path:
+        return self.root / "data" / "val_likelihood"
+
+    @property
+    def likelihood(self) -> Path:
+        return self.root / "likelihood.json"
+
     def stage(self, name: str) -> Path:
         return self.root / name
 

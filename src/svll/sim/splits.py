@@ -19,6 +19,29 @@ SPLITS: dict[str, int] = {"train": 0, "val": SPLIT_SIZE, "test": 2 * SPLIT_SIZE}
 """Split name -> its first seed."""
 
 
+TUNING_SPLITS: tuple[str, ...] = ("train", "val")
+"""The splits a tool that decides something (a step count, a learning rate, a default) may score on: the test
+split is for reporting only, so that a reported figure is never read off tasks that steered the choice."""
+
+
+def tuning_split(split: str, tool: str) -> str:
+    """``split`` if a tuning tool may score on it; the test split is refused.
+
+    Args:
+        split: the split the tool was asked to score on.
+        tool: the tool's name, for the message.
+
+    Raises:
+        SvllError: ``split`` is ``test`` (or unknown).
+    """
+    if split == "test":
+        raise SvllError(f"{tool}: refuses the test split: it tunes, and the test split is for reporting only "
+                        "(choose on val tasks; report on a block of test seeds no decision has looked at)")
+    if split not in TUNING_SPLITS:
+        raise SvllError(f"{tool}: unknown split {split!r}; expected one of {', '.join(TUNING_SPLITS)}")
+    return split
+
+
 def split_seeds(split: str, start: int, count: int) -> range:
     """The task seeds ``start .. start+count-1`` of ``split``.
 
