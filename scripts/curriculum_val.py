@@ -168,22 +168,18 @@ def table(out: Path) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from svll.cli.common import tuning_split_type
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, type=Path, help="work directory")
     p.add_argument("--prepare", action="store_true", help="make the shared inputs (run once, before the variants)")
     p.add_argument("--variant", choices=list(VARIANTS), help="train and score one variant")
     p.add_argument("--table", action="store_true", help="print the variants' table from OUT/results.jsonl")
     p.add_argument("--val-episodes", type=int, default=200, help="val-split closed-loop tasks (seeds 0..)")
-    p.add_argument("--split", default="val", help="the split scored on: val (a tuning tool refuses test)")
+    p.add_argument("--split", default="val", type=tuning_split_type("curriculum_val.py"),
+                   help="the split scored on: val (a tuning tool refuses test)")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     a = p.parse_args(argv)
-    from svll.errors import SvllError
-    from svll.sim.splits import tuning_split
-
-    try:
-        tuning_split(a.split, "curriculum_val.py")
-    except SvllError as e:
-        p.error(str(e))
     if a.table:
         print(table(a.out))
         return 0

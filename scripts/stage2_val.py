@@ -25,23 +25,19 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def main(argv: list[str] | None = None) -> int:
+    from svll.cli.common import tuning_split_type
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=1000, help="train-split episodes (seeds 0..N-1)")
     p.add_argument("--steps", type=int, default=10000, help="optimizer steps")
     p.add_argument("--mistake-rate", type=float, default=0.0,
                    help="recovery demonstrations in the training episodes (data.mistake_rate; 0: none)")
     p.add_argument("--val-episodes", type=int, default=200, help="val-split tasks to evaluate on (seeds 0..)")
-    p.add_argument("--split", default="val", help="the split scored on: val (a tuning tool refuses test)")
+    p.add_argument("--split", default="val", type=tuning_split_type("stage2_val.py"),
+                   help="the split scored on: val (a tuning tool refuses test)")
     p.add_argument("--out", required=True, type=Path, help="work directory (data, base, model, val results)")
     p.add_argument("overrides", nargs="*", help="stage overrides, e.g. train.learning_rate=3e-3")
     a = p.parse_args(argv)
-    from svll.errors import SvllError
-    from svll.sim.splits import tuning_split
-
-    try:
-        tuning_split(a.split, "stage2_val.py")
-    except SvllError as e:
-        p.error(str(e))
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
     import torch

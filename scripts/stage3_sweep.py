@@ -241,13 +241,16 @@ def table(stage2: dict[str, Any], rows: list[dict[str, Any]]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from svll.cli.common import tuning_split_type
+
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--run", required=True, help="a pipeline run directory with stage2/ and prefs/")
     p.add_argument("--out", required=True, help="where the variants go")
     p.add_argument("--episodes", type=int, default=80, help="val-split closed-loop tasks")
     p.add_argument("--seed", type=int, default=0, help="first val-split task seed")
     p.add_argument("--ll-episodes", type=int, default=40, help="val-split expert episodes for the log-likelihood")
-    p.add_argument("--split", default="val", help="the split scored on: val (a tuning tool refuses test)")
+    p.add_argument("--split", default="val", type=tuning_split_type("stage3_sweep.py"),
+                   help="the split scored on: val (a tuning tool refuses test)")
     p.add_argument("--variants", nargs="*", default=[], help=f"built-in variants: {', '.join(BUILTIN)}")
     p.add_argument("--variant", action="append", default=[], help="NAME=SETTING,SETTING,... (repeatable)")
     p.add_argument("--threads", type=int, default=1)
@@ -255,13 +258,6 @@ def main(argv: list[str] | None = None) -> int:
                    help="print the table of every variant in OUT/results.jsonl evaluated on --episodes/--seed (the latest "
                         "row of each) and exit")
     args = p.parse_args(argv)
-    from svll.errors import SvllError
-    from svll.sim.splits import tuning_split
-
-    try:
-        tuning_split(args.split, "stage3_sweep.py")
-    except SvllError as e:
-        p.error(str(e))
     if args.table:
         out = Path(args.out)
         latest: dict[str, dict[str, Any]] = {}

@@ -99,6 +99,20 @@ def _typed(kind: type, name: str) -> Callable[[Callable[[str], Any]], Callable[[
     return mark
 
 
+def tuning_split_type(tool: str) -> Callable[[str], str]:
+    """An argparse ``type`` for a tuning tool's ``--split``: ``train`` or ``val``; ``test`` is refused
+    (:func:`svll.sim.splits.tuning_split`: the test split is for reporting only)."""
+    from svll.sim.splits import tuning_split
+
+    def parse(text: str) -> str:
+        try:
+            return tuning_split(text, tool)
+        except SvllError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+
+    return parse
+
+
 def integer(lo: int | None = None, hi: int | None = None) -> Callable[[str], int]:
     """An argparse ``type``: an integer in ``[lo, hi]`` (either bound may be open)."""
     span = f"an integer >= {lo}" if hi is None else f"an integer from {lo} to {hi}"

@@ -21,7 +21,7 @@ from svll.eval.metrics import METRICS, episode_endings, ordered_categories
 from svll.eval.results import has_paper_metrics
 from svll.eval.violations import VIOLATION_TYPES
 
-__all__ = ["format_p", "paired_table", "render_chart", "render_markdown", "write_report"]
+__all__ = ["format_p", "paired_table", "render_chart", "render_markdown", "save_figure", "write_report"]
 
 HIGHER_IS_BETTER = {"SR": True, "SPL": True, "VAR": True, "LR": False, "CVR": False}
 ER_METRIC_NAMES = ("success", "efficiency", "completeness")
@@ -286,9 +286,16 @@ def render_chart(runs: Sequence[dict[str, Any]], path: str | os.PathLike[str]) -
                frameon=False)
     rows = (len(runs) + 4) // 5
     fig.tight_layout(rect=(0, 0, 1, 1 - 0.06 * rows))
+    return save_figure(fig, path, dpi=120)
+
+
+def save_figure(fig: Any, path: str | os.PathLike[str], *, dpi: int = 110) -> Path:
+    """Write a matplotlib figure as PNG to ``path`` atomically, then close it (whatever happens)."""
+    import matplotlib.pyplot as plt
+
     try:
         with atomic_open(path, "wb") as f:
-            fig.savefig(f, format="png", dpi=120)
+            fig.savefig(f, format="png", dpi=dpi)
     finally:
         plt.close(fig)
     return Path(path)

@@ -13,11 +13,11 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
-from svll.atomic import atomic_open, atomic_write_json, atomic_write_text
+from svll.atomic import atomic_write_json, atomic_write_text
 from svll.config.pipeline import ROWS, PipelineConfig
 from svll.eval.episode_result import EpisodeResult
 from svll.eval.metrics import BOOTSTRAP_RESAMPLES, paired_comparison
-from svll.eval.report import format_p, paired_table
+from svll.eval.report import format_p, paired_table, save_figure
 from svll.pipeline.steps import PipelineStep, RunLayout, duration, read_json
 
 
@@ -321,12 +321,7 @@ def _loss_curves(stage_reports: dict[str, dict[str, Any]], path: Path) -> Path |
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("training loss")
     fig.tight_layout()
-    try:
-        with atomic_open(path, "wb") as f:
-            fig.savefig(f, format="png", dpi=110)
-    finally:
-        plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def write_pipeline_report(pipeline: PipelineView) -> Path:

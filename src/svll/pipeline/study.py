@@ -42,7 +42,7 @@ from svll.config.pipeline import ROWS, PipelineConfig
 from svll.errors import SvllError
 from svll.eval.episode_result import EpisodeResult
 from svll.eval.metrics import METRICS, mcnemar_exact, pair_episodes, paired_bootstrap, paired_rates, spl_value
-from svll.eval.report import format_p
+from svll.eval.report import format_p, save_figure
 
 __all__ = [
     "CLAIMS",
@@ -324,12 +324,7 @@ def _chart(summary: dict[str, Any], seeds: Sequence[int], path: Path) -> Path:
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    try:
-        with atomic_open(path, "wb") as f:
-            fig.savefig(f, format="png", dpi=110)
-    finally:
-        plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def _likelihood(runs: dict[int, Path]) -> dict[str, Any] | None:
