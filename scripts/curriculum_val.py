@@ -15,7 +15,8 @@ Variants (``--variant``): ``curriculum`` (the demo: Stage 1 1,500 steps, then St
 (Direct Stage 2, 17,500), ``balanced`` (Stage 1 and Stage 2 8,750 each: the paper trains both stages
 about equally long), ``s1_no_end`` (the demo's curriculum, but Stage 1's spatial subset without its
 ``TaskCompleted()`` targets). ``--prepare`` makes the shared inputs once (data, base, val tasks and steps);
-the variants can then run side by side. One JSON line per variant goes to ``OUT/results.jsonl``.
+the variants can then run side by side; ``--model-seed K`` repeats one from another base model. One JSON
+line per variant goes to ``OUT/results.jsonl``.
 
     PYTHONPATH=src python scripts/curriculum_val.py --out /tmp/cv --prepare
     PYTHONPATH=src python scripts/curriculum_val.py --out /tmp/cv --variant curriculum &
@@ -53,7 +54,15 @@ def _spatial_no_end(step: Any) -> bool:
     return spatial(step) and step.action != TERMINATE
 
 
-def _configs(out: Path, variant: str) -> dict[str, Any]:
+def _run_dir(out: Path, variant: str, model_seed: int) -> Path:
+    return out / (variant if model_seed == 0 else f"{variant}_seed{model_seed}")
+
+
+def _base(out: Path, model_seed: int) -> Path:
+    return out / "shared" / ("base" if model_seed == 0 else f"base_seed{model_seed}")
+
+
+def _configs(out: Path, variant: str, model_seed: int = 0) -> dict[str, Any]:
     from svll.pipeline import load_pipeline_config, resolve_stage_configs
 
     v = VARIANTS[variant]
@@ -61,11 +70,12 @@ def _configs(out: Path, variant: str) -> dict[str, Any]:
     stages = resolve_stage_configs(cfg)
     s1 = stages["stage1"].model_copy(deep=True)
     s2 = stages["stage2"].model_copy(deep=True)
-    base, train = str(out / "shared" / "base"), str(out / "shared" / "data" / "train" / "train.json")
-    s1.output_dir, s1.model.name_or_path, s1.data.train_file = str(out / variant / "stage1"), base, train
+    run = _run_dir(out, variant, model_seed)
+    base, train = str(_base(out, model_seed)), str(out / "shared" / "data" / "train" / "train.json")
+    s1.output_dir, s1.model.name_or_path, s1.data.train_file = str(run / "stage1"), base, train
     s1.train.max_steps = v["stage1"]
     s1.data.filter = v.get("stage1_filter", s1.data.filter)
-    s2.output_dir, s2.data.train_file = str(out / variant / "stage2"), train
+    s2.output_dir, s2.data.train_file = str(run / "stage2"), train
     s2.model.name_or_path = s1.output_dir if v["stage1"] else base
     s2.train.max_steps = v["stage2"]
     assert v["stage1"] + v["stage2"] == TOTAL_STEPS
@@ -109,13 +119,17 @@ def _with_action(step: Any) -> Any:
     return dataclasses.replace(step, action=TERMINATE)
 
 
-def run_variant(out: Path, variant: str, val_episodes: int) -> dict[str, Any]:
+def run_variant(out: Path, variant: str, val_episodes: int, model_seed: int = 0) -> dict[str, Any]:
     from svll.data.filters import FILTERS
     from svll.data.sources import load_steps
+    from svll.modeling import save_tiny_model
     from svll.trainers.sft import run_sft
 
     FILTERS.setdefault("spatial_no_end", _spatial_no_end)
-    cfgs = _configs(out, variant)
+    cfgs = _configs(out, variant, model_seed)
+    if not (_base(out, model_seed) / "config.json").is_file():
+        m = cfgs["pipeline"].model
+        save_tiny_model(_base(out, model_seed), size=m.size, seed=model_seed)
     t0 = time.perf_counter()
     reports = {}
     for name in ("stage1", "stage2"):
@@ -128,12 +142,12 @@ def run_variant(out: Path, variant: str, val_episodes: int) -> dict[str, Any]:
     seconds = time.perf_counter() - t0
     steps = load_steps(out / "shared" / "val_steps" / "train.json").steps
     forced = {name: teacher_forced(Path(cfgs[name].output_dir), steps) for name in reports}
-    results = out / variant / "val_results.json"
+    results = _run_dir(out, variant, model_seed) / "val_results.json"
     subprocess.run([sys.executable, "-m", "svll.cli", "eval", "--policy", f"hf:{cfgs['stage2'].output_dir}", "--env",
                     "sim", "--tasks", str(out / "shared" / "val_tasks" / "tasks.jsonl"), "--episodes", str(val_episodes),
                     "--batch-size", "16", "--out", str(results), "--no-progress"], check=True)
     r = json.loads(results.read_text(encoding="utf-8"))
-    row = {"variant": variant, **VARIANTS[variant], "train_seconds": round(seconds, 1), "val_episodes": val_episodes,
+    row = {"variant": variant, "model_seed": model_seed, **VARIANTS[variant], "train_seconds": round(seconds, 1), "val_episodes": val_episodes,
            "SR": r["metrics"]["SR"], "CVR": r["metrics"]["CVR"], "LR": r["metrics"]["LR"],
            "premature": r.get("premature_termination"), "endings": r.get("endings"),
            "heldout_accuracy": {k: (v.get("eval") or {}).get("action_accuracy") for k, v in reports.items()},
@@ -148,7 +162,8 @@ def table(out: Path) -> str:
     rows: dict[str, dict[str, Any]] = {}
     for line in (out / "results.jsonl").read_text(encoding="utf-8").splitlines():
         row = json.loads(line)
-        rows[row["variant"]] = row
+        seed = row.get("model_seed", 0)
+        rows[row["variant"] if seed == 0 else f"{row['variant']} (seed {seed})"] = row
     lines = ["| variant | Stage 1 / Stage 2 steps | val SR % | premature end % | CVR % | expert log-lik. (S2) | "
              "log P(end) where the expert goes on: S1 / S2 | end likelier: S1 / S2 |",
              "|---|---:|---:|---:|---:|---:|---:|---:|"]
@@ -179,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--split", default="val", type=tuning_split_type("curriculum_val.py"),
                    help="the split scored on: val (a tuning tool refuses test)")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--model-seed", type=int, default=0, help="the tiny base model's seed (model.seed)")
     a = p.parse_args(argv)
     if a.table:
         print(table(a.out))
@@ -191,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.prepare:
         prepare(a.out, a.val_episodes, a.split)
     if a.variant:
-        print(json.dumps(run_variant(a.out, a.variant, a.val_episodes)))
+        print(json.dumps(run_variant(a.out, a.variant, a.val_episodes, a.model_seed)))
     return 0
 
 
