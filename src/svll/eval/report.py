@@ -133,8 +133,9 @@ def render_markdown(runs: Sequence[dict[str, Any]], *, chart: str | None = None)
     with_er = [(label, run) for label, run in zip(labels, runs) if run.get("er_metrics")]
     out = ["# Closed-loop evaluation", ""]
     out.append(
-        "Values in %, 95% interval in brackets (Wilson for SR, LR and, over actions, VAR and CVR; seeded "
-        "percentile bootstrap over episodes for SPL). N = episodes. ↑ higher is better, ↓ lower is better."
+        "Values in %, 95% interval in brackets (Wilson for SR and LR; seeded bootstraps over episodes for SPL and, "
+        "whole episodes resampled, for the per-action rates VAR and CVR). N = episodes. ↑ higher is better, ↓ lower "
+        "is better."
     )
     out += ["", "## Table 1: all tasks", ""]
     if paper:
