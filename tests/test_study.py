@@ -94,6 +94,11 @@ def test_study_runs_each_seed_and_writes_the_pooled_report(tmp_path: Path) -> No
         "stage2>direct_stage2", "stage3>stage2", "stage3>stage3_dpo", "stage3_dpo>stage2", "stage2>stage1"]
     assert all(c["n"] == 8 and set(c["per_seed"]) == {"0", "1"} for c in doc["claims"])
     assert set(doc["likelihood"]["pooled"]) == {"stage3", "stage3_dpo"}
+    versus = doc["likelihood"]["bdpo_vs_dpo"]
+    assert versus["seeds"] == 2 and versus["steps"] == 2 * doc["likelihood"]["pooled"]["stage3"]["steps"] // 2
+    assert versus["diff"] == pytest.approx(sum(doc["likelihood"]["per_seed"][s]["stage3"]["mean"]
+                                               - doc["likelihood"]["per_seed"][s]["stage3_dpo"]["mean"]
+                                               for s in ("0", "1")) / 2)
     assert set(doc["ordering"]) == {"0", "1"}
     md = (out / "study.md").read_text()
     for part in ("## The paper's claims, pooled over seeds", "## The stages' ordering per seed",

@@ -13,7 +13,8 @@ pipeline is, then writes ``DIR/study.md`` (+ ``study.json``, ``study_sr.png`` an
   coin, so the pooled count is the stratified exact test), with each seed's counts beside it; SPL, VAR and
   CVR differences by a paired bootstrap over tasks resampled within each seed (VAR and CVR episode-level:
   an episode's actions stay one cluster);
-- the expert's log-likelihood change on held-out val expert steps for each Stage 3 (the displacement);
+- the expert's log-likelihood change on held-out val expert steps for each Stage 3 (the displacement),
+  and Bias-DPO against plain DPO on the same steps (a paired bootstrap over steps within each seed);
 - ``outcomes.jsonl.gz``: one line per (row, seed, episode): task, seed, success, path length, expert
   length, actions, executability and violations — enough to recompute every figure, small enough to keep.
 
@@ -293,6 +294,12 @@ def _outcome_lines(results: dict[int, dict[str, dict[str, Any]]]) -> list[str]:
     return lines
 
 
+def _p_text(p: float) -> str:
+    """``= 0.04`` or ``< 0.001``, to follow a ``p``."""
+    text = format_p(p)
+    return f"< {text[1:]}" if text.startswith("<") else f"= {text}"
+
+
 def _pct(x: float) -> str:
     return f"{100 * x:.1f}"
 
@@ -345,6 +352,17 @@ def _likelihood(runs: dict[int, Path]) -> dict[str, Any] | None:
         steps = sum(d["steps"] for d in docs.values() if m in d["models"])
         lower = sum(d["models"][m]["lower_share"] * d["steps"] for d in docs.values() if m in d["models"])
         out["pooled"][m] = {"delta": mean_over_seeds(deltas), "lower_share": lower / max(1, steps), "steps": steps}
+    both = [d for d in docs.values() if {"stage3", "stage3_dpo"} <= set(d["models"])]
+    if both:
+        # Bias-DPO against plain DPO on the same expert steps: the per-step difference of log-likelihoods.
+        a = [v for d in both for v in d["models"]["stage3"]["logps"]]
+        b = [v for d in both for v in d["models"]["stage3_dpo"]["logps"]]
+        strata = [i for i, d in enumerate(both) for _ in d["models"]["stage3"]["logps"]]
+        diff, low, high, p = paired_bootstrap(a, b, strata=strata)
+        per_seed = [d["models"]["stage3"]["delta"] - d["models"]["stage3_dpo"]["delta"] for d in both]
+        out["bdpo_vs_dpo"] = {"diff": diff, "ci95": [low, high], "p": p, "steps": len(a),
+                              "higher_share": sum(x > y for x, y in zip(a, b)) / len(a),
+                              "per_seed": per_seed, "seeds_higher": sum(v > 0 for v in per_seed), "seeds": len(per_seed)}
     return out
 
 
@@ -448,5 +466,12 @@ def _markdown(doc: dict[str, Any], results: dict[int, dict[str, dict[str, Any]]]
             d = pooled["delta"]
             out.append(f"| {ROWS[m].label if m in ROWS else m} | {per} | {d['mean']:+.3f} [{d['ci95'][0]:+.3f}, "
                        f"{d['ci95'][1]:+.3f}] | {100 * pooled['lower_share']:.0f}% |")
+        c = lk.get("bdpo_vs_dpo")
+        if c:
+            out += ["", f"Bias-DPO against plain DPO on the same {c['steps']} expert steps (pooled over seeds, paired "
+                    f"bootstrap over steps within each seed): the expert's log-likelihood is {c['diff']:+.3f} nats per "
+                    f"step higher under Bias-DPO [{c['ci95'][0]:+.3f}, {c['ci95'][1]:+.3f}] (p {_p_text(c['p'])}), "
+                    f"higher on {100 * c['higher_share']:.0f}% of the steps and in {c['seeds_higher']} of "
+                    f"{c['seeds']} seeds."]
     out += ["", f"Episode-level outcomes of every row and seed: `{OUTCOMES_FILENAME}` (one JSON line per episode)."]
     return out
