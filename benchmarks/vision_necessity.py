@@ -10,7 +10,9 @@ demo's 3,500 steps on 1,000 episodes (``data.train_episodes=1000 stage2.override
 9 minutes an arm) the real-frame model has not yet learnt to read the room views, and the ratio
 stays near 0.7. Only the pixels
 differ: the blind run sees one blank frame of the same size at every step (in training and in
-evaluation). Each is then evaluated closed-loop on the same 300 held-out test-split tasks (20–30 s
+evaluation). Each is then evaluated closed-loop on the same 300 held-out val-split tasks (seeds
+500,000.. of the split; ``--split``: this tool has chosen step counts, so it never scores the test split;
+until 2026-12-22 it scored test tasks from ``eval.seed``; 20–30 s
 a model; 80 episodes, the demo's, leave a ratio too noisy to judge: 0.56 on 80 and 0.73 on 300 for
 the same pair of models). The policies' history lists every action tried so far, rejected
 ones too (the pipeline config's ``eval.history_actions``; ``eval.history_actions=executed`` lists
@@ -61,10 +63,21 @@ BENCHMARK_DEFAULTS: tuple[str, ...] = ("data.train_episodes=3000", "stage2.overr
 target is judged at. Stage 2's steps are Direct Stage 2's too."""
 
 
+HELDOUT_SEED = 500_000
+"""First seed (offset in ``--split``) of the closed-loop tasks: apart from the val tasks 0.. that other tuning
+tools score on and from the expert steps of ``--val-episodes`` (seeds 0..)."""
+
+
 def main() -> None:
+    from svll.cli.common import tuning_split_type
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", default=str(REPO / "configs" / "demo.yaml"), help="pipeline config of the recipe")
     parser.add_argument("--eval-episodes", type=int, default=300, help="held-out closed-loop episodes (default: 300)")
+    # It has chosen step counts before (2026-12-21): a tool that decides things scores on val, never on test.
+    parser.add_argument("--split", default="val", type=tuning_split_type("vision_necessity.py"),
+                        help="the split of the closed-loop tasks (seeds 500,000.. of it): val (test is refused: "
+                             "reporting goes through svll pipeline / svll study)")
     parser.add_argument("--val-episodes", type=int, default=150,
                         help="val-split expert episodes for teacher-forced accuracy (default: 150; 0: none)")
     parser.add_argument("--out", default=None, help="keep the runs here (default: a temporary directory)")
@@ -135,10 +148,10 @@ def main() -> None:
     print(f"recipe: {args.config} {label}, {cfg.model.size}: {described}; "
           f"data: {d.train_episodes} episodes, {len(steps)} steps ({time.perf_counter() - t0:.0f}s)", flush=True)
 
-    generate_dataset(root / "test", episodes=args.eval_episodes, seed=cfg.eval.seed, split="test", image_size=d.image_size,
-                     labels=d.labels, categories=d.categories, perturb_rate=d.perturb_rate, tasks_only=True,
-                     progress=False)
-    setup = build_env("sim", EnvOptions(tasks_file=str(root / "test" / "tasks.jsonl")))
+    generate_dataset(root / "heldout", episodes=args.eval_episodes, seed=HELDOUT_SEED, split=args.split,
+                     image_size=d.image_size, labels=d.labels, categories=d.categories, perturb_rate=d.perturb_rate,
+                     tasks_only=True, progress=False)
+    setup = build_env("sim", EnvOptions(tasks_file=str(root / "heldout" / "tasks.jsonl")))
     val_steps = {}
     if args.val_episodes:
         generate_dataset(root / "val", episodes=args.val_episodes, seed=0, split="val", image_size=d.image_size,

@@ -1,4 +1,4 @@
-"""Chaos: the tiny pipeline killed with SIGKILL at 20 seeded random moments and restarted each time ends
+"""Chaos: the tiny pipeline killed with SIGKILL at 23 seeded random moments and restarted each time ends
 with the run directory of an uninterrupted run (slow).
 
 The moments are spread over every step: kill ``i`` waits for its step to start (its ``running`` or
@@ -30,9 +30,10 @@ REPO = Path(__file__).resolve().parents[1]
 CONFIG = "configs/tiny/pipeline.yaml"
 CHECKPOINTS = ["stage1.overrides.train.save_steps=10", "stage2.overrides.train.save_steps=10",
                "direct_stage2.overrides.train.save_steps=10", "stage3.overrides.train.save_steps=2"]
+# (stage3.overrides reach the plain-DPO Stage 3 too: it is Stage 3's config with the loss at standard DPO)
 """A checkpoint halfway through each training stage (the tiny config saves only at the end), so a kill
 can land before, during and after one and the restart resumes from it."""
-KILLS = 20
+KILLS = 23
 SEED = 0
 TIMING_KEYS = {"created", "seconds"}
 """Fields that only say when or how fast (the results' ``created``, ``config.seconds``)."""
@@ -133,7 +134,7 @@ def _partial_files(run: Path) -> list[str]:
     return bad
 
 
-def test_twenty_kills_all_recovered(tmp_path: Path) -> None:
+def test_a_kill_in_every_step_all_recovered(tmp_path: Path) -> None:
     t0 = time.perf_counter()
     ref = tmp_path / "ref"
     rc, _, out = _run_and_kill(ref, None, 0.0)
@@ -141,11 +142,11 @@ def test_twenty_kills_all_recovered(tmp_path: Path) -> None:
     seconds = {p.name.split(".")[0]: float(json.loads(p.read_text())["seconds"])
                for p in (ref / "steps").glob("*.done.json")}
     steps = [m.group(1) for line in out if (m := _STEP_LINE.match(line)) and m.group(2) == "running"]
-    assert len(steps) == len(seconds) == 18
+    assert len(steps) == len(seconds) == 21
 
     # One kill in every step, the two left over in two training stages; in the pipeline's order.
     rng = random.Random(SEED)
-    extra = rng.sample(["stage1", "stage2", "direct_stage2", "stage3"], KILLS - len(steps))
+    extra = rng.sample(["stage1", "stage2", "direct_stage2", "stage3", "stage3_dpo"], KILLS - len(steps))
     plan = [(s, rng.uniform(0.0, 0.9 * max(seconds[s], 0.05))) for s in sorted(steps + extra, key=steps.index)]
     run = tmp_path / "run"
     log = []

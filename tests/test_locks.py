@@ -137,7 +137,7 @@ def test_two_pipelines_on_one_run_directory(tmp_path: Path) -> None:
     assert first.returncode == 0, err[-3000:]
     assert (run / "report.md").is_file() and not (run / LOCK_FILENAME).exists()
     done = sorted(p.name for p in (run / "steps").glob("*.done.json"))
-    assert len(done) == 18 and all(json.loads((run / "steps" / n).read_text())["run_id"] for n in done)
+    assert len(done) == 21 and all(json.loads((run / "steps" / n).read_text())["run_id"] for n in done)
 
 
 def test_under_a_distributed_launch_rank_0_alone_locks_a_stages_output_dir(tmp_path: Path,
