@@ -6,11 +6,14 @@
 # Tuned on val-split tasks: batch 8 learnt more per second than 4 or 16, the xs model more per step than wider
 # or deeper ones, a short system text halves the prompt, a from-scratch vision encoder trains
 # (freeze.vision_encoder: false), and 1,000 episodes did as well as 600, 2,000 or 3,000 (docs/results.md,
-# 2026-12-18 and 2026-12-21). Not so the step count: 16,000 Stage-2 steps (from 10,000) were chosen on
-# 2026-12-21 from test-split runs on seeds 2,000,000..2,000,299 (the val evidence that day was mixed), so that
-# block is spent: the rows are scored on a fresh block (eval.seed below) that no decision has looked at.
+# 2026-12-18 and 2026-12-21). The total step count (17,500, as 1,500 + 16,000 until 2026-12-22) was chosen on
+# 2026-12-21 from test-split runs on seeds 2,000,000..2,000,299, so that block is spent: the rows are scored on a
+# fresh block (eval.seed below) that no decision has looked at. Stage 1 and Stage 2 train 8,750 steps each, as
+# the paper trains both stages about equally long: on val tasks (scripts/curriculum_val.py, docs/results.md
+# 2026-12-22) the balanced split beat Direct Stage 2 at equal steps on two model seeds (37 won / 24 lost,
+# 51 / 24) and ended fewer episodes prematurely than 1,500 + 16,000 (47% against 62%).
 # Direct Stage 2 trains as many steps as Stage 1 and Stage 2 together (direct_stage2.equal_compute: 17,500),
-# so the ablation differs in its curriculum, not its compute. Stage 2 and Direct Stage 2 train side by side on
+# so the ablation differs in its curriculum, not its compute. Stage 1 -> Stage 2 and Direct Stage 2 train side by side on
 # the two cores. One run is one draw (single runs spread ~10 points): claims about the recipe are judged over
 # seeds with `svll study --config configs/demo.yaml --seeds 0 1 2` (docs/results.md).
 # Measured: README "Headline results" and docs/results.md.
@@ -36,7 +39,7 @@ stage1:
     freeze: {vision_encoder: false}      # a random encoder has nothing to keep: it trains too
     prompt: {system: "Next action."}     # the built-in system text is ~80 of ~170 prompt tokens
     data: {eval_fraction: 0.05}          # held-out training episodes for next-action accuracy
-    train: {max_steps: 1500, batch_size: 8, learning_rate: 2.0e-3, warmup_ratio: 0.05, lr_scheduler: cosine,
+    train: {max_steps: 8750, batch_size: 8, learning_rate: 2.0e-3, warmup_ratio: 0.05, lr_scheduler: cosine,
             logging_steps: 100, save_steps: 1000, save_total_limit: 1, dataloader_workers: 0}
 stage2:
   config: configs/tiny/stage2.yaml
@@ -44,7 +47,7 @@ stage2:
     freeze: {vision_encoder: false}
     prompt: {system: "Next action."}
     data: {eval_fraction: 0.05}
-    train: {max_steps: 16000, batch_size: 8, learning_rate: 2.0e-3, warmup_ratio: 0.05, lr_scheduler: cosine,
+    train: {max_steps: 8750, batch_size: 8, learning_rate: 2.0e-3, warmup_ratio: 0.05, lr_scheduler: cosine,
             logging_steps: 100, save_steps: 1000, save_total_limit: 1, dataloader_workers: 0}
 direct_stage2:
   overrides: {}            # the ablation differs from Stage 2 only in starting from the base
