@@ -27,6 +27,7 @@ line per variant goes to ``OUT/results.jsonl``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import subprocess
@@ -44,8 +45,6 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "balanced": {"stage1": 8_750, "stage2": 8_750},
     "s1_no_end": {"stage1": 1_500, "stage2": 16_000, "stage1_filter": "spatial_no_end"},
 }
-LIKELIHOOD_SEED = 100_000
-LIKELIHOOD_EPISODES = 40
 
 
 def _spatial_no_end(step: Any) -> bool:
@@ -84,6 +83,7 @@ def _configs(out: Path, variant: str, model_seed: int = 0) -> dict[str, Any]:
 
 def prepare(out: Path, val_episodes: int, split: str) -> None:
     from svll.modeling import save_tiny_model
+    from svll.pipeline.recipe import LIKELIHOOD_SEED
     from svll.sim.generate import generate_dataset
 
     cfg = _configs(out, "curriculum")["pipeline"]
@@ -92,7 +92,7 @@ def prepare(out: Path, val_episodes: int, split: str) -> None:
               "labels": d.labels, "progress": False}
     generate_dataset(shared / "data" / "train", episodes=d.train_episodes, seed=d.train_seed, split="train", **common)
     generate_dataset(shared / "val_tasks", episodes=val_episodes, seed=0, split=split, tasks_only=True, **common)
-    generate_dataset(shared / "val_steps", episodes=LIKELIHOOD_EPISODES, seed=LIKELIHOOD_SEED, split=split,
+    generate_dataset(shared / "val_steps", episodes=cfg.eval.likelihood_episodes, seed=LIKELIHOOD_SEED, split=split,
                      **common)
     save_tiny_model(shared / "base", size=cfg.model.size, seed=cfg.model.seed)
 
@@ -105,18 +105,10 @@ def teacher_forced(model_dir: Path, steps: list[Any]) -> dict[str, Any]:
     policy = build_policy(f"hf:{model_dir}", PolicyOptions(device="cpu"))
     expert = action_logps(policy.model, policy.encoder, steps)
     going = [i for i, s in enumerate(steps) if s.action != TERMINATE]
-    end = action_logps(policy.model, policy.encoder, [steps[i].model_copy(update={"action": TERMINATE})
-                                                     if hasattr(steps[i], "model_copy") else _with_action(steps[i])
-                                                     for i in going])
+    end = action_logps(policy.model, policy.encoder, [dataclasses.replace(steps[i], action=TERMINATE) for i in going])
     return {"expert_logp": sum(expert) / len(expert), "steps": len(steps), "non_final_steps": len(going),
             "end_logp_non_final": sum(end) / len(end),
             "end_likelier_share": sum(e > expert[i] for e, i in zip(end, going)) / len(going)}
-
-
-def _with_action(step: Any) -> Any:
-    import dataclasses
-
-    return dataclasses.replace(step, action=TERMINATE)
 
 
 def run_variant(out: Path, variant: str, val_episodes: int, model_seed: int = 0) -> dict[str, Any]:

@@ -144,10 +144,12 @@ def resolve_stage_configs(cfg: PipelineConfig, *, source: str = "pipeline") -> d
     stage1 = _stage_config("stage1", cfg.stage1.config, [("stage1.overrides", cfg.stage1.overrides)], {
         "output_dir": str(layout.stage("stage1")), "model.name_or_path": base, "data.train_file": train_file,
     }, source)
+    stage2 = _stage_config("stage2", cfg.stage2.config, s2_layers, {
+        "output_dir": str(layout.stage("stage2")), "model.name_or_path": str(layout.stage("stage1")),
+        "data.train_file": train_file,
+    }, source)
     direct_layers = []
     if cfg.direct_stage2.equal_compute:
-        stage2 = _stage_config("stage2", cfg.stage2.config, s2_layers, {"output_dir": str(layout.stage("stage2")),
-                               "model.name_or_path": base, "data.train_file": train_file}, source)
         if stage1.train.max_steps <= 0 or stage2.train.max_steps <= 0:
             raise ConfigError(f"{source}: key 'direct_stage2.equal_compute': needs train.max_steps set (> 0) in stage1 "
                               f"and stage2, got {stage1.train.max_steps} and {stage2.train.max_steps} (epochs give "
@@ -157,10 +159,7 @@ def resolve_stage_configs(cfg: PipelineConfig, *, source: str = "pipeline") -> d
         direct_layers = [("direct_stage2.equal_compute", {"train": {"max_steps": steps}})]
     return {
         "stage1": stage1,
-        "stage2": _stage_config("stage2", cfg.stage2.config, s2_layers, {
-            "output_dir": str(layout.stage("stage2")), "model.name_or_path": str(layout.stage("stage1")),
-            "data.train_file": train_file,
-        }, source),
+        "stage2": stage2,
         "direct_stage2": _stage_config(
             "stage2", cfg.stage2.config, [*s2_layers, *direct_layers, ("direct_stage2.overrides", cfg.direct_stage2.overrides)], {
                 "output_dir": str(layout.stage("direct_stage2")), "model.name_or_path": base, "data.train_file": train_file,

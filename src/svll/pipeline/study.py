@@ -179,9 +179,8 @@ def run_study(config: str, seeds: Sequence[int], out: str | os.PathLike[str], *,
     if seeds_at_once == 1 or len(seeds) == 1:
         for seed, cfg in cfgs.items():
             echo(f"study: seed {seed} -> {cfg.output_dir}")
-            run_pipeline(cfg, progress=progress, echo=echo,
-                         command=f"svll pipeline --config {config} {' '.join(overrides)} model.seed={seed} "
-                                 f"output_dir={cfg.output_dir}".replace("  ", " "))
+            words = ["svll", "pipeline", "--config", config, *overrides, f"model.seed={seed}", f"output_dir={cfg.output_dir}"]
+            run_pipeline(cfg, progress=progress, echo=echo, command=" ".join(shlex.quote(w) for w in words))
     else:
         jobs = pipeline_jobs(next(iter(cfgs.values())))
         _run_side_by_side(config, overrides, seeds, root, jobs, min(seeds_at_once, len(seeds)), progress, echo)
