@@ -95,7 +95,7 @@ def test_study_runs_each_seed_and_writes_the_pooled_report(tmp_path: Path) -> No
     assert all(c["n"] == 8 and set(c["per_seed"]) == {"0", "1"} for c in doc["claims"])
     assert set(doc["likelihood"]["pooled"]) == {"stage3", "stage3_dpo"}
     versus = doc["likelihood"]["bdpo_vs_dpo"]
-    assert versus["seeds"] == 2 and versus["steps"] == 2 * doc["likelihood"]["pooled"]["stage3"]["steps"] // 2
+    assert versus["seeds"] == 2 and versus["steps"] == doc["likelihood"]["pooled"]["stage3"]["steps"]
     assert versus["diff"] == pytest.approx(sum(doc["likelihood"]["per_seed"][s]["stage3"]["mean"]
                                                - doc["likelihood"]["per_seed"][s]["stage3_dpo"]["mean"]
                                                for s in ("0", "1")) / 2)
